@@ -66,6 +66,7 @@ class Row:
     e2e_p50_ms: float | None = None
     e2e_p99_ms: float | None = None
     rss_mb: float | None = None
+    pss_mb: float | None = None
 
 
 def rss_mb() -> float:
@@ -74,6 +75,37 @@ def rss_mb() -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _worker_pids(loop: Any) -> list[int]:
+    return [pid for w in loop.workers.values() if (pid := getattr(w, "pid", None)) is not None]
+
+
+def daemon_cpu_seconds(loop: Any) -> float:
+    """CPU time of the daemon: this process and its bus worker processes (if any)."""
+    total = time.process_time()
+    tick = os.sysconf("SC_CLK_TCK")
+    for pid in _worker_pids(loop):
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick    # utime + stime
+    return total
+
+
+def _smaps_mb(pid: int | str, key: str) -> float:
+    with open(f"/proc/{pid}/smaps_rollup") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024.0
+    return math.nan
+
+
+def daemon_memory_mb(loop: Any) -> tuple[float, float]:
+    """(RSS summed over the daemon's processes, PSS summed): RSS counts the pages the worker
+    processes share with the daemon (the interpreter, numpy) once per process; PSS splits
+    shared pages between their users, so its sum is what the service costs in memory."""
+    pids: list[int | str] = ["self", *_worker_pids(loop)]
+    return sum(_smaps_mb(p, "Rss") for p in pids), sum(_smaps_mb(p, "Pss") for p in pids)
 
 
 def bare_loop(rate: float, seconds: float, *, plain: bool, realtime: bool = True) -> Row:
@@ -240,6 +272,7 @@ def daemon_run(rate: float, seconds: float, *, realtime: bool = True) -> Row:
             recorder = RecordingInbox(daemon.inbox)
             sender = SenderProcess(port, [j.name for j in config.joints])
             marks: dict[str, float] = {}
+            traces: list[list[tuple[float, float]]] = []
 
             def on_tick() -> None:
                 loop = daemon.loop
@@ -247,18 +280,19 @@ def daemon_run(rate: float, seconds: float, *, realtime: bool = True) -> Row:
                 if "start" not in marks:
                     marks["start"] = time.monotonic()
                     for w in loop.workers.values():
-                        w.trace = deque(maxlen=100_000)
+                        w.enable_trace(100_000)
                     sender.go.set()
                 elif "measure" not in marks and time.monotonic() - marks["start"] >= WARMUP_S:
                     marks["measure"] = time.monotonic()
-                    marks["cpu"] = time.process_time()
+                    marks["cpu"] = daemon_cpu_seconds(loop)
                     marks["ticks"] = loop.ticks
                     marks["overruns"] = loop.scheduler.overruns  # type: ignore[union-attr]
                     loop.scheduler.lateness_stats.reset()  # type: ignore[union-attr]
                 elif "measure" in marks and time.monotonic() - marks["measure"] >= seconds:
                     marks["end"] = time.monotonic()
-                    marks["cpu_end"] = time.process_time()
-                    marks["rss"] = rss_mb()
+                    marks["cpu_end"] = daemon_cpu_seconds(loop)
+                    marks["rss"], marks["pss"] = daemon_memory_mb(loop)
+                    traces.extend(w.take_trace() for w in loop.workers.values())
                     daemon.request_stop("bench done")
 
             with sender:
@@ -269,12 +303,12 @@ def daemon_run(rate: float, seconds: float, *, realtime: bool = True) -> Row:
             wall = marks["end"] - marks["measure"]
             ticks = loop.ticks - marks["ticks"] - 1
             late = loop.scheduler.lateness_stats.summary()
-            e2e = end_to_end(sent, recorder.received, [list(w.trace or ()) for w in loop.workers.values()],
+            e2e = end_to_end(sent, recorder.received, traces,
                              marks["measure"], marks["end"])
             return Row("servoflow daemon", rate, ticks / wall, late.p50 * 1e6, late.p99 * 1e6, late.max * 1e6,
                        loop.scheduler.overruns - int(marks["overruns"]),
                        100.0 * (marks["cpu_end"] - marks["cpu"]) / wall,
-                       e2e[0], e2e[1], marks["rss"])
+                       e2e[0], e2e[1], marks["rss"], marks["pss"])
 
 
 
@@ -315,8 +349,8 @@ def end_to_end(sent: list[float], received: dict[int, float], traces: list[list[
 
 def table(rows: list[Row]) -> str:
     head = ("| loop | rate Hz | achieved Hz | lateness p50 us | p99 us | max us | overruns | CPU % "
-            "| end-to-end p50 ms | p99 ms | RSS MB |")
-    lines = [head, "|" + "|".join(["---"] * 11) + "|"]
+            "| end-to-end p50 ms | p99 ms | RSS MB | PSS MB |")
+    lines = [head, "|" + "|".join(["---"] * 12) + "|"]
 
     def f(v: float | None, fmt: str) -> str:
         return "-" if v is None else fmt.format(v)
@@ -325,7 +359,7 @@ def table(rows: list[Row]) -> str:
         lines.append(
             f"| {r.label} | {r.rate:g} | {r.achieved:.1f} | {r.p50_us:.0f} | {r.p99_us:.0f} | {r.max_us:.0f} "
             f"| {r.overruns} | {r.cpu_pct:.0f} | {f(r.e2e_p50_ms, '{:.2f}')} | {f(r.e2e_p99_ms, '{:.2f}')} "
-            f"| {f(r.rss_mb, '{:.0f}')} |")
+            f"| {f(r.rss_mb, '{:.0f}')} | {f(r.pss_mb, '{:.0f}')} |")
     return "\n".join(lines)
 
 
@@ -341,7 +375,8 @@ def verdicts(rows: list[Row]) -> list[str]:
             f"{rate:g} Hz: lateness p99 {ratio:.2f}x bare ({'ok' if ratio <= 1.5 else 'MISSED'} <= 1.5x); "
             f"end-to-end p99 {d.e2e_p99_ms if d.e2e_p99_ms is not None else float('nan'):.2f} ms "
             f"({'ok' if e2e_ok else 'MISSED'} <= {budget:.2f} ms); "
-            f"RSS {d.rss_mb:.0f} MB ({'ok' if (d.rss_mb or 0) < 80 else 'MISSED'} < 80 MB)")
+            f"memory PSS {d.pss_mb or 0:.0f} MB ({'ok' if (d.pss_mb or 0) < 80 else 'MISSED'} < 80 MB; "
+            f"RSS summed over the processes {d.rss_mb or 0:.0f} MB)")
     return out
 
 
@@ -355,7 +390,7 @@ def median_rows(runs: list[Row]) -> Row:
 
     return Row(first.label, first.rate, med("achieved") or 0.0, med("p50_us") or 0.0,
                med("p99_us") or 0.0, med("max_us") or 0.0, int(med("overruns") or 0),
-               med("cpu_pct") or 0.0, med("e2e_p50_ms"), med("e2e_p99_ms"), med("rss_mb"))
+               med("cpu_pct") or 0.0, med("e2e_p50_ms"), med("e2e_p99_ms"), med("rss_mb"), med("pss_mb"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -385,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
         print("- " + line)
     print(f"\n(median of {args.repeat} interleaved runs of {args.seconds:g} s; machine: {os.cpu_count()} CPUs, "
           f"Python {sys.version.split()[0]}, load average {os.getloadavg()[0]:.2f} at the end; daemon CPU "
-          "and RSS are the daemon's (the bench process); the emulator and the sender run in processes of their own; "
+          "and memory are the daemon's (the bench process and its bus worker processes); the emulator and the sender run in processes of their own; "
           f"real-time threads {'off' if args.no_realtime else 'where permitted'})")
     return 0
 

@@ -7,7 +7,8 @@ the vendor SDK drivers) runs at ``--rate`` Hz, fed 100 UDP datagrams per second 
 
 Reported:
 
-* RSS of the daemon process, sampled every ``--sample`` seconds: after warm-up, at the end,
+* RSS of the daemon (summed over its processes: this one and the bus worker processes),
+  sampled every ``--sample`` seconds: after warm-up, at the end,
   the growth between them and the slope of a least-squares line through all samples after
   warm-up (MB per hour) -- a leak shows as a steady slope, allocator noise does not;
 * watchdog: the daemon's own health predicate (:class:`servoflow.daemon.notify.LoopHealth`:
@@ -41,20 +42,13 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from loop import free_udp_port, robot_config  # noqa: E402  (bench/loop.py: the same robot)
+from loop import daemon_memory_mb, free_udp_port, robot_config  # noqa: E402  (bench/loop.py: the same robot)
 
 from servoflow.daemon.demo_cmd import EmulatorProcess  # noqa: E402
 from servoflow.daemon.notify import LoopHealth, Notifier, Watchdog  # noqa: E402
 from servoflow.daemon.runtime import Daemon  # noqa: E402
 
 SEND_HZ = 100.0
-
-
-def rss_mb() -> float:
-    """Resident set size of this process now (MB), from /proc (ru_maxrss is a peak)."""
-    with open("/proc/self/statm") as f:
-        pages = int(f.read().split()[1])
-    return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
 
 
 @dataclass
@@ -156,7 +150,7 @@ def run_soak(seconds: float, *, rate: float = 500.0, watchdog: float = 5.0, samp
                 now = loop.scheduler.now if loop.scheduler is not None else 0.0
                 if now >= state["next"]:
                     state["next"] += sample
-                    samples.append((now - state["t0"], rss_mb()))
+                    samples.append((now - state["t0"], daemon_memory_mb(loop)[0]))
 
             names = [j.name for j in config.joints]
             sender = threading.Thread(target=_sender, args=(port, stop, names, sent), daemon=True)

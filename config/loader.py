@@ -409,6 +409,7 @@ class _Parser:
             if feedback is not None and rate is not None and feedback > rate:
                 t.error("feedback_hz", f"must be at most daemon.rate_hz ({rate:g}), got {feedback!r}")
                 feedback = None
+            worker = t.string("worker", "auto", choices=s.BUS_WORKERS)
             t.finish()
             if name is not None:
                 if name in names:
@@ -418,12 +419,13 @@ class _Parser:
                 if port in ports:
                     t.error("port", f"already used by {ports[port]}; one bus per port")
                 ports.setdefault(port, t.path)
-            if None in (name, protocol, port, baudrate) or (t.has("feedback_hz") and feedback is None):
+            if None in (name, protocol, port, baudrate, worker) or (t.has("feedback_hz") and feedback is None):
                 continue
             if feedback is None:
                 feedback = min(50.0, rate) if rate is not None else 50.0
             out.append(s.BusConfig(name=name, protocol=protocol, port=port,  # type: ignore[arg-type]
-                                   baudrate=baudrate, feedback_hz=feedback))  # type: ignore[arg-type]
+                                   baudrate=baudrate, feedback_hz=feedback,  # type: ignore[arg-type]
+                                   worker=worker))  # type: ignore[arg-type]
         return tuple(out)
 
     def joints(

@@ -26,6 +26,10 @@ NETWORK_INPUTS: tuple[str, ...] = ("udp", "tcp", "osc")
 STREAM_INPUTS: tuple[str, ...] = ("tcp", "unix")  # connection-oriented: max_connections applies
 TARGET_MODES: tuple[str, ...] = ("extrapolate", "interpolate")
 LOG_LEVELS: tuple[str, ...] = ("debug", "info", "warning", "error")
+BUS_WORKERS: tuple[str, ...] = ("auto", "process", "thread")
+# From this loop rate up, "auto" bus workers run as processes: below it a worker thread's
+# share of the interpreter lock costs the loop little (bench/loop.py, README "Benchmarks").
+PROCESS_WORKER_HZ = 400.0
 STOP_ACTIONS: tuple[str, ...] = ("hold", "release", "park")
 STALE_ACTIONS: tuple[str, ...] = ("hold", "park")
 LIMIT_ACTIONS: tuple[str, ...] = ("hold", "release")
@@ -72,6 +76,10 @@ class BusConfig:
     port: str
     baudrate: int
     feedback_hz: float = 50.0
+    # "process": the bus's worker runs in a process of its own (no interpreter lock shared
+    # with the control loop, ~20 MB more memory); "thread": in the daemon's process; "auto":
+    # a process from PROCESS_WORKER_HZ up (see daemon/bus_process.py, README).
+    worker: str = "auto"
 
 
 @dataclass(frozen=True, kw_only=True)

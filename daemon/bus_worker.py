@@ -284,6 +284,23 @@ class BusWorker:
         self.mailbox.wake()
         return fut
 
+    def forget_fault(self, pos: int) -> None:
+        """A fault cleared from outside (a reboot, a re-arm): the next check starts afresh."""
+        h = self.health[pos]
+        h.hardware_error, h.pending_error, h.faults = 0, 0, ()
+
+    def enable_trace(self, maxlen: int) -> None:
+        """Keep the last ``maxlen`` (input stamp, written at) pairs (benches, recorders)."""
+        self.trace = deque(maxlen=maxlen)
+
+    def take_trace(self) -> list[tuple[float, float]]:
+        """The traced pairs so far, oldest first; the trace starts over."""
+        if self.trace is None:
+            return []
+        out = list(self.trace)
+        self.trace.clear()
+        return out
+
     def _run_jobs(self) -> None:
         while self._jobs:
             fn, fut = self._jobs.popleft()

@@ -26,14 +26,16 @@ import concurrent.futures
 import logging
 import math
 from collections import deque
+from dataclasses import replace
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from servoflow.config.schema import JointConfig, RobotConfig
+from servoflow.config.schema import PROCESS_WORKER_HZ, BusConfig, JointConfig, RobotConfig
 from servoflow.drivers.errors import BusError, UnknownRegister
 
+from .bus_process import BusSpec, ProcessBusWorker
 from .bus_worker import BusWorker
 from .clock import Clock, RealClock
 from .follower import SecondOrderFollower
@@ -75,7 +77,9 @@ class _BusPlan:
 class ControlLoop:
     """One robot's control loop. See the module docstring.
 
-    ``buses`` maps bus names to open :class:`servoflow.drivers.bus.Bus` objects; ``units``
+    ``buses`` maps bus names to open :class:`servoflow.drivers.bus.Bus` objects (the loop
+    uses them for start-up; ``bus_specs`` say how a worker process opens its own connection
+    for a bus whose config asks for ``worker = "process"``); ``units``
     (joint name -> ``JointUnits``) is built from the models at :meth:`start` when not given.
     With ``threaded=False`` the bus workers are serviced synchronously inside :meth:`tick`
     (deterministic tests on a simulated clock); the daemon always runs them threaded.
@@ -91,9 +95,13 @@ class ControlLoop:
         units: Mapping[str, Any] | None = None,
         threaded: bool = True,
         gc_policy: GcPolicy | None = None,
+        bus_specs: Mapping[str, BusSpec] | None = None,
     ) -> None:
         self.config = config
         self.buses = dict(buses)
+        # How a worker process reopens each bus; buses without one (objects handed in, a
+        # mock) are worked by threads.
+        self.bus_specs = dict(bus_specs or {})
         self.inbox = inbox
         self.clock: Clock = clock if clock is not None else RealClock()
         self.threaded = threaded
@@ -183,7 +191,8 @@ class ControlLoop:
             wrap=[j.period if j.period is not None else np.nan for j in joints],
         )
         self._plans = self._bus_plans(config)
-        self.workers: dict[str, BusWorker] = {}
+        self.workers: dict[str, BusWorker | ProcessBusWorker] = {}
+        self._process_workers: tuple[ProcessBusWorker, ...] = ()
         self.scheduler: Scheduler | None = None
         self._pending: deque[tuple[Callable[[], Any], concurrent.futures.Future[Any]]] = deque()
         # Called with the tick time after every tick, on the loop thread (safety supervisor,
@@ -276,19 +285,41 @@ class ControlLoop:
         # Workers one real-time step below the loop (where permitted): the loop's deadline
         # first, then the writes it posted.
         rt_priority = getattr(self.clock, "realtime_priority", None)
+        launched: list[ProcessBusWorker] = []
         for plan in self._plans:
             bus_cfg = cfg.bus(plan.name)
-            worker = BusWorker(plan.name, self.buses[plan.name], plan.ids,
-                               feedback_hz=bus_cfg.feedback_hz, clock=self.clock.monotonic,
-                               period=self.period, realtime_priority=_below(rt_priority))
+            spec = self.bus_specs.get(plan.name)
+            worker: BusWorker | ProcessBusWorker
+            if self.threaded and spec is not None and uses_process(bus_cfg, cfg.daemon.rate_hz):
+                models = {sid: self._units[cfg.joints[k].name].model.name
+                          for k, sid in zip(plan.joints, plan.ids)}
+                worker = ProcessBusWorker(plan.name, replace(spec, models=models), plan.ids,
+                                          feedback_hz=bus_cfg.feedback_hz, period=self.period,
+                                          realtime_priority=_below(rt_priority))
+            else:
+                worker = BusWorker(plan.name, self.buses[plan.name], plan.ids,
+                                   feedback_hz=bus_cfg.feedback_hz, clock=self.clock.monotonic,
+                                   period=self.period, realtime_priority=_below(rt_priority))
             worker.present[:] = self.ticks_out[plan.joints]
             worker.present_at[:] = now
             worker.last_goals[:] = self.ticks_out[plan.joints]
             self.workers[plan.name] = worker
-            if self.threaded:
+            if isinstance(worker, ProcessBusWorker):
+                worker.launch()          # all children import and open their ports at once
+                launched.append(worker)
+            elif self.threaded:
                 worker.start()
             else:
                 worker.prime(now)
+        self._process_workers = tuple(launched)
+        try:
+            for worker in launched:
+                worker.wait_ready()
+        except BaseException as exc:
+            for w in self.workers.values():
+                w.stop()
+            self.workers.clear()
+            raise StartupError(f"bus worker process: {exc}") from exc
         prepare = getattr(self.clock, "prepare_thread", None)
         if prepare is not None:
             prepare()
@@ -485,6 +516,8 @@ class ControlLoop:
         self._advance(T, now)
         self._to_ticks(self.commanded)
         self._post(now)
+        for worker in self._process_workers:
+            worker.poll()       # their reports, read here: no other thread takes the lock for them
         self.ticks += 1
         if now - self._rate_t0 >= 1.0:
             self.rate = (self.ticks - self._rate_n) / (now - self._rate_t0)
@@ -849,6 +882,11 @@ def _num(value: float) -> float | None:
 
 def bus_family(config: RobotConfig, bus: str) -> str:
     return config.bus(bus).protocol
+
+
+def uses_process(bus: BusConfig, rate_hz: float) -> bool:
+    """Whether a bus's worker runs in a process of its own (``worker``, "auto": by rate)."""
+    return bus.worker == "process" or (bus.worker == "auto" and rate_hz >= PROCESS_WORKER_HZ)
 
 
 def _below(priority: int | None) -> int | None:

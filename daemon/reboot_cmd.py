@@ -137,14 +137,13 @@ def handle_reboot(daemon: Daemon, supervisor: SafetySupervisor, req: Mapping[str
             raise ControlError(f"{name}: servo {servo_id} gave no present position")
         ticks = int(read.positions[servo_id])
         rearm_servo(bus, servo_id, ticks)
-        health = worker.health[pos]
-        health.hardware_error, health.pending_error, health.faults = 0, 0, ()
         return ticks
 
     try:
         ticks = _on_worker(worker, rearm_at_present, f"{name}: re-arm")
     except BusError as exc:
         raise ControlError(f"{name}: cannot re-arm servo {servo_id}: {exc}") from None
+    worker.forget_fault(pos)
     why = "rebooted" if rebooted else "re-armed"
     rec = loop.submit(lambda: supervisor.clear_fault(k, ticks, why, rearm=False)).result(JOB_TIMEOUT)
     what = "rebooted" if rebooted else "re-armed (no reboot needed: the servo reports no error)"

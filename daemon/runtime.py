@@ -24,6 +24,7 @@ from typing import Any
 
 from servoflow.config.schema import RobotConfig
 
+from .bus_process import BusSpec
 from .clock import Clock, RealClock
 from .control import ControlError, ControlServer
 from .inputs.manager import InputManager
@@ -88,7 +89,8 @@ class Daemon:
             self.inputs = InputManager(self.config.inputs, self.schema, self.inbox, self.clock)
             self.inputs.open()
             self.buses = self._open_buses()
-            self.loop = ControlLoop(self.config, self.buses, self.inbox, clock=self.clock)
+            self.loop = ControlLoop(self.config, self.buses, self.inbox, clock=self.clock,
+                                    bus_specs=self._bus_specs())
             self.loop.start()
             self.tuning.attach(self.loop)
             self.inputs.start()
@@ -99,6 +101,14 @@ class Daemon:
         self.started_at = self.clock.monotonic()
         self.state = "running"
         self.service.started()
+
+    def _bus_specs(self) -> dict[str, BusSpec]:
+        """How worker processes reopen the buses this daemon opened (none for buses handed
+        in as objects: those stay with threads in this process)."""
+        if self._given_buses is not None:
+            return {}
+        return {b.name: BusSpec(b.protocol, b.port, b.baudrate, options=dict(self._bus_options))
+                for b in self.config.buses if b.name in self.buses}
 
     def _open_buses(self) -> dict[str, Any]:
         if self._given_buses is not None:

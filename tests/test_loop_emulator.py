@@ -34,12 +34,12 @@ from test_bad_input_corpus import JSON_CORPUS  # the shared corpus of bad messag
 
 
 class Robot:
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, worker: str = "thread") -> None:
         base = load_config(demo_config_path())
         self.master, slave = os.openpty()
         self.serial_path = os.ttyname(slave)
         self._slave = slave
-        buses = tuple(replace(b, port=str(tmp / b.name)) for b in base.buses)
+        buses = tuple(replace(b, port=str(tmp / b.name), worker=worker) for b in base.buses)
         inputs = (
             InputConfig(type="udp", bind="127.0.0.1:0", name="udp"),
             InputConfig(type="tcp", bind="127.0.0.1:0", name="tcp"),
@@ -93,9 +93,10 @@ def wait_for(pred: Callable[[], bool], timeout: float, what: Callable[[], str] =
         time.sleep(0.02)
 
 
-@pytest.fixture(scope="module")
-def robot(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Robot]:
-    r = Robot(tmp_path_factory.mktemp("emu"))
+# Every test runs against both bus worker kinds: threads in the daemon, and a process per bus.
+@pytest.fixture(scope="module", params=["thread", "process"])
+def robot(tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Iterator[Robot]:
+    r = Robot(tmp_path_factory.mktemp("emu"), worker=request.param)
     yield r
     r.close()
 
