@@ -6,21 +6,23 @@ loop: a loop thread waking for its deadline waits until the worker reaches a blo
 call or the switch interval expires. At 500-1000 Hz with two buses that wait dominated the
 loop's tick lateness (bench/loop.py). :class:`ProcessBusWorker` has the same surface as the
 thread worker for the loop, the safety supervisor, status and tuning, and runs the unchanged
-``BusWorker`` in a child process (``python -m servoflow.daemon.bus_process``) that opens its
-own connection to the port.
+``BusWorker`` in a forked child that opens its own connection to the port.
 
-Two channels per bus, both socketpairs, so the kernel orders everything (no shared memory
-whose stores a weakly ordered CPU, e.g. a Raspberry Pi's, could show out of order):
+Three socketpairs per bus, so the kernel orders everything (no shared memory whose stores a
+weakly ordered CPU, e.g. a Raspberry Pi's, could show out of order):
 
-* goals, loop -> child: one fixed-size datagram per tick on a SOCK_SEQPACKET pair, sent
-  without blocking (a full socket means a stuck child: the snapshot is dropped and counted,
-  the loop never waits). The child drains what is queued and writes the newest, as the
-  thread worker's single-slot mailbox does;
-* control, both ways: pickled tuples. Parent -> child: bus calls of jobs, stats and trace
-  requests, fault resets, stop. Child -> parent: feedback (present positions) after each
-  read, health after each status check, counters when the port goes or returns and ten
-  times a second otherwise. Each message costs the parent's receiver thread a few tens of
-  microseconds under the lock, about 70 times a second instead of the worker's every tick.
+* goals, loop -> child: one fixed-size datagram per tick (SOCK_SEQPACKET), sent without
+  blocking (a full socket means a stuck child: the snapshot is dropped and counted, the
+  loop never waits). The child drains what is queued and writes the newest, as the thread
+  worker's single-slot mailbox does;
+* reports, child -> loop: one fixed-size record (present positions, health, counters)
+  after each read or status check, when the port goes or returns, and ten times a second
+  otherwise. The *loop thread* takes the newest after posting its goals (one non-blocking
+  ``recv`` per tick): a receiving thread would hold the interpreter lock at moments the
+  loop cannot choose, which is the very cost this module removes;
+* control, both ways: pickled tuples, rare. Daemon -> child: bus calls of jobs, stats and
+  trace requests, fault resets, stop. Child -> daemon: replies, start-up success or
+  failure, and texts (last error, fault names) when they change.
 
 Jobs (``call(fn)``: torque, reboot, a register) keep their form: ``fn`` runs on a job thread
 in the daemon with a :class:`RemoteBus` whose methods run on the child's bus between two
@@ -32,7 +34,6 @@ when told, and when the daemon's end of the control channel closes (the daemon d
 """
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import contextlib
 import copy
@@ -46,11 +47,8 @@ import pickle
 import select
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
@@ -59,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from .bus_worker import IDLE_READ_AFTER, BusCounters, BusWorker, ServoHealth
+from .bus_worker import BusCounters, BusWorker, ServoHealth
 from .latency import LatencyStats
 
 log = logging.getLogger(__name__)
@@ -180,6 +178,39 @@ def unpack_error(packed: tuple[str, str, str, dict[str, Any]]) -> BaseException:
 
 
 # -- the daemon's side ---------------------------------------------------------------------
+class ChildHandle:
+    """A forked child by pid: poll / wait / kill, reaped exactly once."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:
+                self.returncode = -1
+                return self.returncode
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float) -> int | None:
+        deadline = time.monotonic() + timeout
+        while self.poll() is None:
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.005)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+            self.wait(5.0)
+
+
 class GoalPoster:
     """The loop's end of the goal channel: same ``post`` as GoalMailbox, never blocks."""
 
@@ -254,7 +285,7 @@ class ProcessBusWorker:
         self.last_goals = np.zeros(n, dtype=np.int64)
         self.last_write_at = math.nan
         self.up = True
-        self.proc: subprocess.Popen[bytes] | None = None
+        self.proc: ChildHandle | None = None
         self._ctl: Connection | None = None
         self.mailbox: GoalPoster | None = None  # type: ignore[assignment]
         self._send_lock = threading.Lock()
@@ -272,20 +303,38 @@ class ProcessBusWorker:
 
     # -- lifecycle --------------------------------------------------------------------
     def launch(self) -> None:
-        """Start the child and hand it its set-up (non-blocking: see :meth:`wait_ready`)."""
+        """Fork the child and hand it its set-up (non-blocking: see :meth:`wait_ready`).
+
+        A fork, not a fresh interpreter: the child shares the daemon's already imported
+        pages copy-on-write (numpy, the drivers, the SDKs), which costs a few MB instead of
+        ~20 MB per bus and starts in milliseconds. What a fork of a threaded process must
+        not do, it does not: the child keeps only its three channel ends and the standard
+        streams open, logs through a handler of its own, never returns into the daemon's
+        code, freezes the inherited heap (no collection runs inherited finalizers) and
+        leaves with ``os._exit``."""
         ctl_parent, ctl_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         goal_parent, goal_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         rep_parent, rep_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        ends = (ctl_child, goal_child, rep_child)
-        try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "servoflow.daemon.bus_process",
-                 "--control", str(ctl_child.fileno()), "--goals", str(goal_child.fileno()),
-                 "--reports", str(rep_child.fileno())],
-                pass_fds=tuple(e.fileno() for e in ends), stdin=subprocess.DEVNULL, close_fds=True)
-        finally:
-            for e in ends:
-                e.close()
+        setup = {
+            "name": self.name, "protocol": self.spec.protocol, "port": self.spec.port,
+            "baudrate": self.spec.baudrate, "models": dict(self.spec.models),
+            "options": dict(self.spec.options), "ids": self.ids, "feedback_hz": self.feedback_hz,
+            "period": self.period, "realtime_priority": self.realtime_priority,
+            "log_level": self.log_level, "present": self.present.tolist(),
+            "last_goals": self.last_goals.tolist(),
+        }
+        keep = (ctl_child.fileno(), goal_child.fileno(), rep_child.fileno())
+        pid = os.fork()
+        if pid == 0:      # the child: never returns
+            code = 1
+            try:
+                gc.freeze()
+                code = child_main(keep, setup)
+            finally:
+                os._exit(code)
+        for end in (ctl_child, goal_child, rep_child):
+            end.close()
+        self.proc = ChildHandle(pid)
         goal_parent.setblocking(False)
         rep_parent.setblocking(False)
         self._reports = rep_parent
@@ -294,14 +343,6 @@ class ProcessBusWorker:
         self._receiver = threading.Thread(target=self._receive, name=f"servoflow-bus-{self.name}-rx", daemon=True)
         self._receiver.start()
         self._jobs = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"servoflow-bus-{self.name}-job")
-        self._send(("setup", {
-            "name": self.name, "protocol": self.spec.protocol, "port": self.spec.port,
-            "baudrate": self.spec.baudrate, "models": dict(self.spec.models),
-            "options": dict(self.spec.options), "ids": self.ids, "feedback_hz": self.feedback_hz,
-            "period": self.period, "realtime_priority": self.realtime_priority,
-            "log_level": self.log_level, "present": self.present.tolist(),
-            "last_goals": self.last_goals.tolist(),
-        }))
 
     def wait_ready(self, timeout: float = READY_TIMEOUT) -> None:
         """Block until the child has opened its port; raises (and stops it) when it cannot."""
@@ -329,12 +370,9 @@ class ProcessBusWorker:
         with contextlib.suppress(OSError, ValueError):
             self._send(("stop",))
         if self.proc is not None:
-            try:
-                self.proc.wait(timeout + 1.0)
-            except subprocess.TimeoutExpired:
+            if self.proc.wait(timeout + 1.0) is None:
                 log.warning("bus %s: worker process still busy after %.1f s; killing it", self.name, timeout + 1.0)
                 self.proc.kill()
-                self.proc.wait()
         if self._ctl is not None:
             with contextlib.suppress(OSError):
                 self._ctl.close()
@@ -599,8 +637,6 @@ class _Child:
     def setup(self, cfg: Mapping[str, Any]) -> None:
         from servoflow.drivers.bus import open_bus
 
-        logging.basicConfig(level=cfg["log_level"], stream=sys.stderr,
-                            format=f"%(levelname)s servoflow bus {cfg['name']}: %(message)s")
         self.bus = open_bus(cfg["protocol"], cfg["port"], cfg["baudrate"], models=cfg["models"],
                             **cfg["options"])
         worker = _ReportingWorker(self, cfg["name"], self.bus, cfg["ids"], feedback_hz=cfg["feedback_hz"],
@@ -729,25 +765,22 @@ class _ReportingWorker(BusWorker):
         self._child.report(self)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="servoflow-bus", description=__doc__)
-    parser.add_argument("--control", type=int, required=True)
-    parser.add_argument("--goals", type=int, required=True)
-    parser.add_argument("--reports", type=int, required=True)
-    args = parser.parse_args(argv)
+def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
+    """The forked child's life (see ProcessBusWorker.launch); returns its exit code."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
-    ctl = Connection(args.control)
-    goals = socket.socket(fileno=args.goals)
-    reports = socket.socket(fileno=args.reports)
+    with contextlib.suppress(ValueError):
+        signal.set_wakeup_fd(-1)
+    _close_inherited(keep)
+    _own_logging(cfg["name"], cfg["log_level"])
+    ctl_fd, goal_fd, rep_fd = keep
+    ctl = Connection(ctl_fd)
+    goals = socket.socket(fileno=goal_fd)
+    reports = socket.socket(fileno=rep_fd)
     reports.setblocking(False)
     child = _Child(ctl, goals, reports)
     try:
-        msg = ctl.recv()
-    except (EOFError, OSError):
-        return 1
-    try:
-        child.setup(msg[1])
+        child.setup(cfg)
     except Exception as exc:
         child.send(("failed", _pack_error(exc)))
         return 1
@@ -759,5 +792,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def _close_inherited(keep: Sequence[int]) -> None:
+    """Close every descriptor but the standard streams and ``keep``: an inherited port,
+    input socket or pseudo-terminal held open here would outlive its owner's close (an
+    emulator's unplug, a restart binding the same address)."""
+    lo = 3
+    for fd in sorted(keep):
+        os.closerange(lo, fd)
+        lo = fd + 1
+    os.closerange(lo, os.sysconf("SC_OPEN_MAX") if hasattr(os, "sysconf") else 65536)
+
+
+def _own_logging(name: str, level: int) -> None:
+    """A fresh handler on fd 2: the inherited ones may write to closed descriptors, and a
+    stream's lock held by another thread at the fork would never be released here."""
+    stream = open(2, "w", buffering=1, closefd=False)   # noqa: SIM115 (lives as long as the process)
+    handler = logging.StreamHandler(stream)
+    handler.setFormatter(logging.Formatter(f"%(levelname)s servoflow bus {name}: %(message)s"))
+    for logger in [logging.getLogger(), *(lg for lg in logging.Logger.manager.loggerDict.values()
+                                          if isinstance(lg, logging.Logger))]:
+        logger.handlers.clear()
+    root = logging.getLogger()
+    root.addHandler(handler)
+    root.setLevel(level)

@@ -68,6 +68,7 @@ class Daemon:
         self.state = "created"
         self.started_at = math.nan
         self._signals: deque[int] = deque()
+        self._stop_signals = 0          # SIGINT/SIGTERM received and handled
         self._stop_reason = ""
         self._register_commands()
         self.tuning = TuningService(self)
@@ -218,8 +219,18 @@ class Daemon:
             if self.service.on_signal(signum):     # SIGHUP: reload
                 continue
             if signum in (signal.SIGINT, signal.SIGTERM):
-                log.info("%s: stopping", name)
-                self._stop_reason = name
+                self._stop_signals += 1
+                if self._stop_signals == 1:
+                    log.info("%s: stopping", name)
+                    self._stop_reason = name
+
+    def stop_signalled_again(self) -> bool:
+        """A second SIGINT/SIGTERM (a second Ctrl-C, systemd's final TERM): cut the park short.
+        Counts signals that came together with the first one too, and ones not handled yet
+        (the park runs the loop's ticks, not this thread's signal handling)."""
+        pending = sum(1 for s in self._signals if s in (signal.SIGINT, signal.SIGTERM))
+        other_first = 1 if self._stop_signals == 0 and self._stop_reason else 0   # e.g. "ran for 60 s"
+        return self._stop_signals + pending + other_first > 1
 
     # -- control commands -------------------------------------------------------------------
     def _register_commands(self) -> None:

@@ -510,7 +510,11 @@ class SafetySupervisor:
         start = loop.clock.monotonic()
         end = start + timeout
         while not self.park_done():
-            if loop.clock.monotonic() >= end or interrupted():
+            if interrupted():
+                log.warning("park: interrupted after %.2f s (another stop signal); releasing now",
+                            loop.clock.monotonic() - start)
+                return False
+            if loop.clock.monotonic() >= end:
                 log.warning("park: not there after %.2f s; releasing anyway", loop.clock.monotonic() - start)
                 return False
             loop.tick()

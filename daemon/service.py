@@ -75,8 +75,9 @@ class ServiceLayer:
         if daemon.inputs is not None:
             daemon.inputs.stop()     # a live stream must not pull the joints off the park pose
         try:
-            arrived = self.supervisor.park(interrupted=lambda: bool(daemon._signals))
-            self.stop_outcome = "parked" if arrived else "park timed out"
+            arrived = self.supervisor.park(interrupted=daemon.stop_signalled_again)
+            self.stop_outcome = ("parked" if arrived else
+                                 "park interrupted" if daemon.stop_signalled_again() else "park timed out")
         except Exception:
             log.exception("park failed; releasing")
             self.stop_outcome = "park failed"

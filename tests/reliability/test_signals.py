@@ -29,7 +29,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def robot_text(tmp: Path, on_stop: str, f: float = 2.0, max_deg: float = 90.0, port: int = 0) -> str:
+def robot_text(tmp: Path, on_stop: str, f: float = 2.0, max_deg: float = 90.0, port: int = 0,
+               worker: str = "thread") -> str:
     return f"""
 [[input]]
 type = "udp"
@@ -48,6 +49,7 @@ name = "arm"
 protocol = "dynamixel2"
 port = "{tmp}/arm"
 baudrate = 1000000
+worker = "{worker}"
 
 [[joint]]
 name = "shoulder"
@@ -76,11 +78,12 @@ park = 10.0
 
 
 class Proc:
-    def __init__(self, tmp: Path, on_stop: str, env: dict[str, str] | None = None) -> None:
+    def __init__(self, tmp: Path, on_stop: str, env: dict[str, str] | None = None, f: float = 2.0,
+                 worker: str = "thread") -> None:
         self.tmp = tmp
         self.path = tmp / "robot.toml"
         self.port = free_port()
-        self.path.write_text(robot_text(tmp, on_stop, port=self.port))
+        self.path.write_text(robot_text(tmp, on_stop, f=f, port=self.port, worker=worker))
         self.config = load_config(self.path)
         self.emulator = EmulatedRobot(self.config).start()
         # start away from the park pose: the servos were left at 40 and -30 degrees
@@ -147,8 +150,8 @@ class Proc:
 def proc_factory(tmp_path: Path) -> Iterator:
     made: list[Proc] = []
 
-    def make(on_stop: str, env: dict[str, str] | None = None) -> Proc:
-        p = Proc(tmp_path, on_stop, env)
+    def make(on_stop: str, env: dict[str, str] | None = None, f: float = 2.0, worker: str = "thread") -> Proc:
+        p = Proc(tmp_path, on_stop, env, f, worker)
         made.append(p)
         return p
 
@@ -161,14 +164,15 @@ def angle(ticks: float) -> float:
     return (ticks - 2048) * 360.0 / 4096
 
 
+@pytest.mark.parametrize("worker", ["thread", "process"])
 @pytest.mark.parametrize("policy", ["hold", "release", "park"])
-def test_sigterm_stops_within_2s_following_the_policy(proc_factory, policy: str) -> None:
-    p = proc_factory(policy)
+def test_sigterm_stops_within_2s_following_the_policy(proc_factory, policy: str, worker: str) -> None:
+    p = proc_factory(policy, worker=worker)
     time.sleep(0.3)
     assert p.servo(1).registers["torque_enable"] == 1
     # a stream keeps asking for 40 / -30 degrees while the daemon stops
     took = p.stop(stream={"shoulder": 40.0, "elbow": -30.0})
-    print(f"\n{policy}: stopped in {took:.2f} s")
+    print(f"\n{policy}, {worker} workers: stopped in {took:.2f} s")
     assert p.proc.returncode == 0, p.output()
     assert took < 2.0, f"took {took:.2f} s\n{p.output()}"
     torque = [p.servo(s).registers["torque_enable"] for s in (1, 2)]
@@ -181,6 +185,65 @@ def test_sigterm_stops_within_2s_following_the_policy(proc_factory, policy: str)
         goals = [angle(p.servo(s).registers["goal_position"]) for s in (1, 2)]
         assert abs(goals[0] - 0.0) < 1.0 and abs(goals[1] - 10.0) < 1.0, (goals, p.output())
         assert "parked" in p.output()
+
+
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_a_second_sigterm_cuts_the_park_short_and_releases(proc_factory, worker: str) -> None:
+    # f = 0.2 Hz: the shoulder needs far longer than park_timeout (1.2 s) to reach 0 degrees,
+    # so only the second signal can end the stop early
+    p = proc_factory("park", f=0.2, worker=worker)
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    p.proc.send_signal(signal.SIGTERM)
+    # the kernel merges a second SIGTERM sent before the first is delivered: wait for the
+    # first to be handled (the merged case is test_stop_signals_are_counted_not_merged)
+    deadline = time.monotonic() + 5.0
+    while "SIGTERM: stopping" not in p.output():
+        assert time.monotonic() < deadline, p.output()
+        time.sleep(0.01)
+    time.sleep(0.1)
+    p.proc.send_signal(signal.SIGTERM)
+    p.proc.wait(10.0)
+    took = time.monotonic() - t0
+    out = p.output()
+    assert p.proc.returncode == 0, out
+    assert "park: interrupted" in out and "not there after" not in out, out
+    assert took < 1.0, f"took {took:.2f} s (the park alone would take 1.2 s)\n{out}"
+    assert [p.servo(s).registers["torque_enable"] for s in (1, 2)] == [0, 0]
+    assert out.count("SIGTERM: stopping") == 1
+
+
+def test_stop_signals_are_counted_not_merged(tmp_path: Path) -> None:
+    """Two stop signals handled in one pass (they came between two ticks) still count as two;
+    a SIGHUP during the park does not cut it short; a stop for another reason (a timed run)
+    is cut short by the first signal."""
+    from servoflow.daemon.runtime import Daemon
+    from servoflow.drivers.mock import MockBus
+
+    from service_rig import config, joint
+
+    def daemon() -> Daemon:
+        return Daemon(config((joint("shoulder", 1),)), buses={"a": MockBus({1: "XL430-W250"})},
+                      control_socket=tmp_path / "ctl.sock")
+
+    d = daemon()
+    d._on_signal(signal.SIGTERM, None)
+    d._handle_signals()
+    assert d._stop_reason == "SIGTERM" and not d.stop_signalled_again()
+    d._on_signal(signal.SIGHUP, None)                 # pending, not handled: the park runs ticks
+    assert not d.stop_signalled_again()
+    d._on_signal(signal.SIGINT, None)
+    assert d.stop_signalled_again()
+    d = daemon()
+    d._on_signal(signal.SIGINT, None)
+    d._on_signal(signal.SIGTERM, None)
+    d._handle_signals()
+    assert d._stop_reason == "SIGINT" and d.stop_signalled_again()
+    d = daemon()
+    d.request_stop("ran for 60 s")
+    assert not d.stop_signalled_again()
+    d._on_signal(signal.SIGTERM, None)
+    assert d.stop_signalled_again()
 
 
 def test_sighup_valid_then_invalid_file_and_sd_notify(proc_factory, tmp_path: Path) -> None:
