@@ -388,6 +388,7 @@ class _Parser:
             log_level=t.string("log_level", "info", choices=s.LOG_LEVELS),
             servo_profile=t.boolean("servo_profile", False),
             realtime_priority=t.integer("realtime_priority", 0, lo=0, hi=99),
+            input_service=t.string("input_service", "auto", choices=s.INPUT_SERVICES),
         )
         t.finish()
         if any(v is None for v in values.values()):

@@ -30,6 +30,11 @@ BUS_WORKERS: tuple[str, ...] = ("auto", "process", "thread")
 # From this loop rate up, "auto" bus workers run as processes: below it a worker thread's
 # share of the interpreter lock costs the loop little (bench/loop.py, README "Benchmarks").
 PROCESS_WORKER_HZ = 400.0
+INPUT_SERVICES: tuple[str, ...] = ("auto", "loop", "thread")
+# From this loop rate up, "auto" socket inputs are served by the control loop thread between
+# ticks: below it a selector thread taking the interpreter lock when a message arrives costs
+# the loop little.
+LOOP_INPUTS_HZ = 400.0
 STOP_ACTIONS: tuple[str, ...] = ("hold", "release", "park")
 STALE_ACTIONS: tuple[str, ...] = ("hold", "park")
 LIMIT_ACTIONS: tuple[str, ...] = ("hold", "release")
@@ -65,6 +70,11 @@ class DaemonConfig:
     # process is permitted it (root, or LimitRTPRIO / CAP_SYS_NICE in the unit); 0 = off.
     # Opt-in: a real-time thread that misbehaves can starve a small robot computer.
     realtime_priority: int = 0
+    # Who serves the socket inputs (udp, osc, tcp, unix): "thread", a selector thread of
+    # their own; "loop", the control loop thread in one bounded pass a tick, so a message
+    # never takes the interpreter lock from the loop at a moment it cannot choose; "auto":
+    # "loop" from LOOP_INPUTS_HZ up. Serial inputs always have a reader thread.
+    input_service: str = "auto"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -76,8 +86,8 @@ class BusConfig:
     port: str
     baudrate: int
     feedback_hz: float = 50.0
-    # "process": the bus's worker runs in a process of its own (no interpreter lock shared
-    # with the control loop, ~20 MB more memory); "thread": in the daemon's process; "auto":
+    # "process": the bus's worker runs in a forked process of its own (no interpreter lock
+    # shared with the control loop, a few MB more memory); "thread": in the daemon's process; "auto":
     # a process from PROCESS_WORKER_HZ up (see daemon/bus_process.py, README).
     worker: str = "auto"
 

@@ -32,7 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from servoflow.config.schema import PROCESS_WORKER_HZ, BusConfig, JointConfig, RobotConfig
+from servoflow.config.schema import (
+    LOOP_INPUTS_HZ, PROCESS_WORKER_HZ, BusConfig, DaemonConfig, JointConfig, RobotConfig,
+)
 from servoflow.drivers.errors import BusError, UnknownRegister
 
 from .bus_process import BusSpec, ProcessBusWorker
@@ -48,6 +50,9 @@ from .targets import TargetInbox
 log = logging.getLogger(__name__)
 
 START_READ_ATTEMPTS = 5
+# Share of a period the loop thread may spend serving socket inputs in one tick (when it
+# serves them): decoding and checking a message of 12 targets takes about 0.04 ms.
+INPUT_PASS_SHARE = 0.25
 # Registers that give a servo its own motion profile, zeroed at start (0 = unlimited) unless
 # the config keeps them: Dynamixel 2.0 profile velocity/acceleration, Dynamixel 1.0 moving
 # speed, Feetech goal speed and acceleration.
@@ -199,6 +204,11 @@ class ControlLoop:
         # watchdog, live tuning): they may change loop state without locks.
         self.tick_observers: list[Callable[[float], None]] = []
         self._observer_errors = 0
+        # Socket inputs served here (InputManager.serve_pass), given this tick's budget in
+        # seconds; None when a thread of their own serves them.
+        self.input_pass: Callable[[float], int] | None = None
+        self.input_budget = INPUT_PASS_SHARE * self.period
+        self.input_pass_errors = 0
         self._started = False
         self._stopping = False
         self.ticks = 0
@@ -512,6 +522,15 @@ class ControlLoop:
         now = sched.now
         if self._pending:
             self._run_pending()
+        if self.input_pass is not None:
+            # before taking targets, so a message that came in during the last period moves
+            # the joints in this tick, as it would from the input thread
+            try:
+                self.input_pass(self.input_budget)
+            except Exception:  # the inputs' own guard missed it; the robot's loop goes on
+                self.input_pass_errors += 1
+                if self.input_pass_errors <= 10:
+                    log.exception("input pass failed")
         self._take_targets(now)
         self._advance(T, now)
         self._to_ticks(self.commanded)
@@ -882,6 +901,12 @@ def _num(value: float) -> float | None:
 
 def bus_family(config: RobotConfig, bus: str) -> str:
     return config.bus(bus).protocol
+
+
+def inputs_in_loop(daemon: DaemonConfig) -> bool:
+    """Whether the loop thread serves the socket inputs (``input_service``, "auto": by rate)."""
+    return daemon.input_service == "loop" or (daemon.input_service == "auto"
+                                              and daemon.rate_hz >= LOOP_INPUTS_HZ)
 
 
 def uses_process(bus: BusConfig, rate_hz: float) -> bool:

@@ -28,7 +28,7 @@ from .bus_process import BusSpec
 from .clock import Clock, RealClock
 from .control import ControlError, ControlServer
 from .inputs.manager import InputManager
-from .loop import ControlLoop
+from .loop import ControlLoop, inputs_in_loop
 from .presets import Params, TuningError, checked, number
 from .service import ServiceLayer
 from .targets import TargetInbox, TargetSchema
@@ -94,7 +94,10 @@ class Daemon:
                                     bus_specs=self._bus_specs())
             self.loop.start()
             self.tuning.attach(self.loop)
-            self.inputs.start()
+            in_loop = inputs_in_loop(self.config.daemon)
+            self.inputs.start(thread=not in_loop)
+            if in_loop:
+                self.loop.input_pass = self.inputs.serve_pass
         except BaseException:
             self.state = "failed"
             self.shutdown()

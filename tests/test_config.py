@@ -287,6 +287,7 @@ RULES = [
     ("daemon.integrator", "euler", "daemon.integrator", "must be one of 'exact', 'pole-matching'"),
     ("daemon.log_level", "verbose", "daemon.log_level", "must be one of 'debug', 'info'"),
     ("daemon.servo_profile", "no", "daemon.servo_profile", "must be true or false"),
+    ("daemon.input_service", "selector", "daemon.input_service", "must be one of 'auto', 'loop', 'thread'"),
     ("joint.0.min", -200.0, "joint[0] 'shoulder'.min", "beyond the reach of XL430-W250 with offset 0.0: at least -180"),
     ("joint.2.max", 181.0, "joint[2] 'elbow'.max", "beyond the reach of STS3215 with offset 0.0: at most 179.9"),
     ("joint.0.park", 100.0, "joint[0] 'shoulder'.park", "must be within min and max (-90.0 .. 90.0), got 100.0"),

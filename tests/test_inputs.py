@@ -11,6 +11,7 @@ import os
 import select
 import socket
 import stat
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -694,3 +695,64 @@ def test_rate_limited_log(caplog: pytest.LogCaptureFixture) -> None:
     lines = [r.getMessage() for r in caplog.records]
     assert lines == ["bad 1", "different", "bad 99 (50 similar messages suppressed)"]
     assert rl.suppressed == 50
+
+
+# -- served from the control loop ------------------------------------------------------------
+
+
+def _ready(manager: InputManager, name: str) -> None:
+    """Wait until the kernel shows the input's socket readable (loopback is immediate, but
+    say so rather than assume it)."""
+    select.select([manager.input(name)._sock], [], [], 1.0)
+
+
+def test_inputs_served_by_the_loop_thread_in_bounded_passes(schema: TargetSchema, inbox: TargetInbox,
+                                                            clock: FakeClock) -> None:
+    m = InputManager([spec("udp", "127.0.0.1:0"), spec("tcp", "127.0.0.1:0")], schema, inbox, clock)
+    m.start(thread=False)
+    try:
+        assert m.served_from_loop
+        assert not any(t.name == "servoflow-inputs" for t in threading.enumerate())
+        assert {s["served_by"] for s in m.stats().values()} == {"loop thread"}
+        udp = m.input("udp")
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for k in range(5):
+                s.sendto(json.dumps({"targets": {"elbow": k}}).encode(), udp.address)
+            _ready(m, "udp")
+            assert m.serve_pass(1.0) == 5 and udp.counters.accepted == 5
+            assert m.serve_pass(1.0) == 0          # nothing left: returns at once
+            # no budget: one event (one datagram) per pass, the rest waits in the kernel
+            for k in range(3):
+                s.sendto(json.dumps({"targets": {"shoulder": k}}).encode(), udp.address)
+            _ready(m, "udp")
+            assert [m.serve_pass(0.0) for _ in range(4)] == [1, 1, 1, 0]
+        assert udp.counters.accepted == 8 and inbox.drain().messages == 8
+        # a stream client: accepted, its requests answered, all from serve_pass
+        with socket.create_connection(m.input("tcp").address, timeout=3.0) as c:
+            line = json.dumps({"targets": {"elbow": 5}}).encode() + b"\n"
+            c.sendall(line * 40)                      # ~1.3 kB: more than one event reads
+            replies = b""
+            deadline = time.monotonic() + 3.0
+            passes = 0
+            while replies.count(b"\n") < 40:
+                assert time.monotonic() < deadline, (replies, m.stats())
+                if m.serve_pass(0.0):
+                    passes += 1
+                if select.select([c], [], [], 0.001)[0]:
+                    replies += c.recv(65536)
+            assert replies == b'{"ok": true}\n' * 40
+            assert passes >= 3                        # accept, then at least two reads of <= 1 kB
+    finally:
+        m.stop()
+    assert m.serve_pass(1.0) == 0                     # stopped: nothing to serve, no error
+    assert m.handler_errors == 0
+
+
+def test_serve_pass_is_a_no_op_while_a_thread_serves(schema: TargetSchema, inbox: TargetInbox) -> None:
+    m = InputManager([spec("udp", "127.0.0.1:0")], schema, inbox, time.monotonic)
+    m.start()
+    try:
+        assert not m.served_from_loop and m.serve_pass(1.0) == 0
+        assert m.stats()["udp"]["served_by"] == "input thread"
+    finally:
+        m.stop()

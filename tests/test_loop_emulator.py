@@ -34,7 +34,9 @@ from test_bad_input_corpus import JSON_CORPUS  # the shared corpus of bad messag
 
 
 class Robot:
-    def __init__(self, tmp: Path, worker: str = "thread") -> None:
+    served_by = "input thread"
+
+    def __init__(self, tmp: Path, worker: str = "thread", input_service: str = "thread") -> None:
         base = load_config(demo_config_path())
         self.master, slave = os.openpty()
         self.serial_path = os.ttyname(slave)
@@ -48,7 +50,8 @@ class Robot:
             InputConfig(type="serial", bind=self.serial_path, name="serial", baudrate=115200),
         )
         self.config = replace(base, buses=buses, inputs=inputs,
-                              daemon=replace(base.daemon, control_socket=str(tmp / "ctl.sock")))
+                              daemon=replace(base.daemon, control_socket=str(tmp / "ctl.sock"),
+                                             input_service=input_service))
         self.emulator = EmulatedRobot(self.config).start()
         self.daemon = Daemon(self.config)
         self.thread = threading.Thread(target=self.daemon.run, kwargs={"seconds": 120.0}, daemon=True)
@@ -93,10 +96,13 @@ def wait_for(pred: Callable[[], bool], timeout: float, what: Callable[[], str] =
         time.sleep(0.02)
 
 
-# Every test runs against both bus worker kinds: threads in the daemon, and a process per bus.
-@pytest.fixture(scope="module", params=["thread", "process"])
+# Every test runs against both arrangements: bus workers and socket inputs on threads of
+# the daemon, and a process per bus with the socket inputs served by the loop thread.
+@pytest.fixture(scope="module", params=[("thread", "thread"), ("process", "loop")], ids=["threads", "processes"])
 def robot(tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Iterator[Robot]:
-    r = Robot(tmp_path_factory.mktemp("emu"), worker=request.param)
+    worker, input_service = request.param
+    r = Robot(tmp_path_factory.mktemp("emu"), worker=worker, input_service=input_service)
+    r.served_by = "loop thread" if input_service == "loop" else "input thread"
     yield r
     r.close()
 
@@ -194,6 +200,9 @@ def test_status_reports_buses_and_latency(robot: Robot) -> None:
         assert bus["up"] and bus["writes"] > 100 and bus["reads"] > 5
         assert bus["write_errors"] == 0
     assert all(j["temperature"] is not None for j in status["joints"])
+    served = {i["name"]: i["served_by"] for i in status["inputs"]}
+    assert served == {"udp": robot.served_by, "tcp": robot.served_by, "unix": robot.served_by,
+                      "osc": robot.served_by, "serial": "reader thread"}
 
 
 def test_demo_command_runs_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

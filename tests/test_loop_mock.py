@@ -570,3 +570,34 @@ def test_set_limits_and_caps_live() -> None:
     assert not rig.loop.has_caps
     with pytest.raises(ValueError, match="min < max"):
         rig.loop.set_limits(0, 10.0, 10.0)
+
+
+# -- socket inputs served by the loop thread ----------------------------------------------------
+
+def test_input_pass_runs_before_targets_are_taken_and_cannot_stop_the_loop() -> None:
+    from servoflow.daemon.loop import INPUT_PASS_SHARE, inputs_in_loop
+
+    rig = make_rig((joint("a0", 1),), rate=1000.0)
+    rig.loop.start()
+    budgets: list[float] = []
+
+    def pass_(budget: float) -> int:
+        budgets.append(budget)
+        if len(budgets) == 3:     # a message arrives during this pass: used in the same tick
+            rig.send({"a0": 30.0})
+        if len(budgets) == 5:
+            raise RuntimeError("an input bug")
+        return 0
+
+    rig.loop.input_pass = pass_
+    for _ in range(3):
+        rig.loop.tick()
+    assert rig.loop.target[0] == 30.0 and rig.loop.messages == 1
+    for _ in range(7):
+        rig.loop.tick()
+    assert len(budgets) == 10 and rig.loop.input_pass_errors == 1 and rig.loop.ticks == 10
+    assert budgets[0] == pytest.approx(INPUT_PASS_SHARE / 1000.0)
+    # who serves them: "auto" by rate, or as configured
+    assert inputs_in_loop(DaemonConfig(rate_hz=500.0)) and not inputs_in_loop(DaemonConfig(rate_hz=200.0))
+    assert inputs_in_loop(DaemonConfig(rate_hz=50.0, input_service="loop"))
+    assert not inputs_in_loop(DaemonConfig(rate_hz=1000.0, input_service="thread"))

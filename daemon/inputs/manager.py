@@ -34,6 +34,9 @@ SWEEP_INTERVAL = 0.25  # seconds between housekeeping passes (slow-client timeou
 DEFAULT_MAX_TOTAL_RATE_HZ = 5000.0
 _YIELD_AFTER = 16  # messages in one pass ...
 _YIELD_SECONDS = 0.0002  # ... after which the thread pauses this long
+# Served from the control loop: bytes a stream client's readiness event reads (a few lines),
+# so one event's work stays well inside a pass's budget.
+_LOOP_RECV_BYTES = 1024
 
 
 SocketInput = DatagramInput | StreamInput
@@ -101,6 +104,7 @@ class InputManager:
         self._budget = TokenBucket(max_total_rate_hz, max(10.0, max_total_rate_hz / 100.0),
                                    time.monotonic())
         self.throttled = 0  # polls spent waiting for the processing budget
+        self._served_from_loop = False
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -133,10 +137,20 @@ class InputManager:
             self._close_selector()
             raise
 
-    def start(self) -> None:
-        """Open all inputs and serve them in the background until `stop()`."""
+    def start(self, *, thread: bool = True) -> None:
+        """Open all inputs and serve them until `stop()`: the socket inputs on a selector
+        thread, or (``thread=False``) by whoever calls :meth:`serve_pass` (the control
+        loop, once a tick). Serial inputs always get their reader threads."""
         self.open()
-        if self._thread is None:
+        if not thread:
+            self._served_from_loop = True
+            for inp in self.socket_inputs:
+                # one datagram / a few lines per event: the pass checks its budget between events
+                if isinstance(inp, DatagramInput):
+                    inp.batch = 1
+                else:
+                    inp.recv_bytes = min(inp.recv_bytes, _LOOP_RECV_BYTES)
+        elif self._thread is None:
             self._running = True
             self._thread = threading.Thread(target=self._serve, name="servoflow-inputs",
                                             daemon=True)
@@ -187,23 +201,63 @@ class InputManager:
         before = self._handled()
         events = self._selector.select(timeout)
         for key, mask in events:
-            try:
-                key.data(mask)
-            except Exception:  # a bug in one handler must not take every input down
-                self.handler_errors += 1
-                self._logger.exception("input handler failed")
+            self._dispatch(key, mask)
         handled = self._handled() - before
         self._budget.spend(handled, time.monotonic())
         if handled >= _YIELD_AFTER and self._wake_r is not None:
             # Busy: step off the interpreter lock for a moment so the control loop thread,
             # waiting for it, gets it now rather than at the next forced switch (5 ms).
             select.select([self._wake_r], [], [], _YIELD_SECONDS)
+        self._maybe_sweep()
+        return len(events)
+
+    def serve_pass(self, budget_s: float) -> int:
+        """The socket inputs served by the caller's thread (``start(thread=False)``): handle
+        ready events until none is left or ``budget_s`` has gone, never waiting; what is
+        left stays queued in the kernel for the next pass (the selector is level-triggered,
+        the budget is checked between events, and an event is one datagram or a few lines).
+        Returns the events handled; 0 once stopped."""
+        selector = self._selector
+        if selector is None or not self._served_from_loop:
+            return 0
+        start = time.monotonic()
+        if self._budget.wait_time(start) > 0:
+            self.throttled += 1
+            return 0
+        end = start + budget_s
+        before = self._handled()
+        handled = 0
+        busy = True
+        while busy:
+            events = selector.select(0)
+            busy = bool(events)
+            for key, mask in events:
+                self._dispatch(key, mask)
+                handled += 1
+                if time.monotonic() >= end:
+                    busy = False
+                    break
+        self._budget.spend(self._handled() - before, time.monotonic())
+        self._maybe_sweep()
+        return handled
+
+    @property
+    def served_from_loop(self) -> bool:
+        return self._served_from_loop
+
+    def _dispatch(self, key: selectors.SelectorKey, mask: int) -> None:
+        try:
+            key.data(mask)
+        except Exception:  # a bug in one handler must not take every input down
+            self.handler_errors += 1
+            self._logger.exception("input handler failed")
+
+    def _maybe_sweep(self) -> None:
         now = self.clock()
         if now >= self._next_sweep:
             self._next_sweep = now + SWEEP_INTERVAL
             for inp in self.socket_inputs:
                 inp.sweep(now)
-        return len(events)
 
     def _handled(self) -> int:
         return sum(i.counters.accepted + i.counters.rejected for i in self.socket_inputs)
@@ -240,5 +294,8 @@ class InputManager:
         out: dict[str, dict[str, Any]] = {}
         for inp in self.inputs:
             address = inp.describe_address() if inp.address is not None else inp.spec.bind
-            out[inp.name] = {"type": inp.kind, "address": address, **inp.counters.as_dict()}
+            served = "reader thread" if isinstance(inp, SerialInput) else (
+                "loop thread" if self._served_from_loop else "input thread")
+            out[inp.name] = {"type": inp.kind, "address": address, "served_by": served,
+                             **inp.counters.as_dict()}
         return out

@@ -89,6 +89,7 @@ class StreamInput(InputTransport):
         if spec.type not in ("tcp", "unix"):
             raise ValueError(f"StreamInput serves tcp and unix, not {spec.type!r}")
         self._init_intake(spec, schema, inbox, clock, decoder, logger)
+        self.recv_bytes = _RECV_BYTES   # per readiness event (InputManager.serve_from_loop: less)
         self.max_connections = spec.max_connections
         self.reply_buffer_bytes = reply_buffer_bytes
         self.partial_line_timeout = partial_line_timeout
@@ -255,7 +256,7 @@ class StreamInput(InputTransport):
 
     def _read(self, client: _Client) -> None:
         try:
-            data = client.sock.recv(_RECV_BYTES)
+            data = client.sock.recv(self.recv_bytes)
         except (BlockingIOError, InterruptedError):
             return
         except OSError as exc:

@@ -42,6 +42,7 @@ class DatagramInput(InputTransport):
         logger: logging.Logger = log,
     ) -> None:
         self._init_intake(spec, schema, inbox, clock, decoder, logger)
+        self.batch = _BATCH         # datagrams per readiness event (InputManager.serve_from_loop: 1)
         self._sock: socket.socket | None = None
         self._selector: selectors.BaseSelector | None = None
         self.address: Any = None  # (host, port) actually bound; port 0 resolves here
@@ -69,7 +70,7 @@ class DatagramInput(InputTransport):
         sock = self._sock
         assert sock is not None
         intake = self.intake
-        for _ in range(_BATCH):
+        for _ in range(self.batch):
             try:
                 data, addr = sock.recvfrom(self.max_bytes + 1)
             except (BlockingIOError, InterruptedError):
