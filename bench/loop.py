@@ -92,7 +92,7 @@ def daemon_cpu_seconds(loop: Any) -> float:
     return total
 
 
-def _smaps_mb(pid: int | str, key: str) -> float:
+def smaps_mb(pid: int | str, key: str) -> float:
     with open(f"/proc/{pid}/smaps_rollup") as fh:
         for line in fh:
             if line.startswith(key + ":"):
@@ -105,7 +105,7 @@ def daemon_memory_mb(loop: Any) -> tuple[float, float]:
     processes share with the daemon (the interpreter, numpy) once per process; PSS splits
     shared pages between their users, so its sum is what the service costs in memory."""
     pids: list[int | str] = ["self", *_worker_pids(loop)]
-    return sum(_smaps_mb(p, "Rss") for p in pids), sum(_smaps_mb(p, "Pss") for p in pids)
+    return sum(smaps_mb(p, "Rss") for p in pids), sum(smaps_mb(p, "Pss") for p in pids)
 
 
 def bare_loop(rate: float, seconds: float, *, plain: bool, realtime: bool = True) -> Row:
@@ -139,12 +139,13 @@ def bare_loop(rate: float, seconds: float, *, plain: bool, realtime: bool = True
                0, 100.0 * cpu / wall)
 
 
-def robot_config(rate: float, workdir: Path, udp_port: int) -> RobotConfig:
+def robot_config(rate: float, workdir: Path, udp_port: int, *, worker: str = "auto",
+                 input_service: str = "auto") -> RobotConfig:
     buses = (
         BusConfig(name="dxl", protocol="dynamixel2", port=str(workdir / "dxl"), baudrate=1_000_000,
-                  feedback_hz=50.0),
+                  feedback_hz=50.0, worker=worker),
         BusConfig(name="sts", protocol="feetech-sts", port=str(workdir / "sts"), baudrate=1_000_000,
-                  feedback_hz=50.0),
+                  feedback_hz=50.0, worker=worker),
     )
     joints = []
     for k in range(6):
@@ -154,7 +155,8 @@ def robot_config(rate: float, workdir: Path, udp_port: int) -> RobotConfig:
         joints.append(JointConfig(name=f"s{k}", bus="sts", id=k + 1, model="STS3215", min=-120.0,
                                   max=120.0, f=2.0, zeta=0.7, r=0.0))
     return RobotConfig(
-        daemon=DaemonConfig(rate_hz=rate, control_socket=str(workdir / "control.sock")),
+        daemon=DaemonConfig(rate_hz=rate, control_socket=str(workdir / "control.sock"),
+                            input_service=input_service),
         buses=buses,
         joints=tuple(joints),
         inputs=(InputConfig(type="udp", bind=f"127.0.0.1:{udp_port}", name="udp"),),
@@ -259,11 +261,12 @@ class SenderProcess:
         self._proc.join(5.0)
 
 
-def daemon_run(rate: float, seconds: float, *, realtime: bool = True) -> Row:
+def daemon_run(rate: float, seconds: float, *, realtime: bool = True, worker: str = "auto",
+               input_service: str = "auto") -> Row:
     with tempfile.TemporaryDirectory(prefix="servoflow-bench-") as tmp:
         workdir = Path(tmp)
         port = free_udp_port()
-        config = robot_config(rate, workdir, port)
+        config = robot_config(rate, workdir, port, worker=worker, input_service=input_service)
         # the emulator runs in its own process, as real servos are outside the daemon
         with EmulatorProcess(config):
             if realtime:
@@ -401,6 +404,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="keep every thread (loops, bus workers, emulator) a normal one")
     parser.add_argument("--repeat", type=int, default=3,
                         help="interleaved repetitions; the table shows the median of each figure")
+    parser.add_argument("--worker", choices=("auto", "thread", "process"), default="auto",
+                        help="the buses' worker setting (default: the daemon's auto)")
+    parser.add_argument("--input-service", choices=("auto", "thread", "loop"), default="auto",
+                        help="the daemon's input_service setting (default: auto)")
     args = parser.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",")]
     runs: dict[tuple[str, float], list[Row]] = {}
@@ -409,7 +416,8 @@ def main(argv: list[str] | None = None) -> int:
             realtime = not args.no_realtime
             for row in (bare_loop(rate, args.seconds, plain=True),
                         bare_loop(rate, args.seconds, plain=False, realtime=realtime),
-                        daemon_run(rate, args.seconds, realtime=realtime)):
+                        daemon_run(rate, args.seconds, realtime=realtime, worker=args.worker,
+                                   input_service=args.input_service)):
                 runs.setdefault((row.label, rate), []).append(row)
             print(f"run {rep + 1}/{args.repeat}: {rate:g} Hz done", file=sys.stderr)
     rows = [median_rows(r) for r in runs.values()]
@@ -421,7 +429,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n(median of {args.repeat} interleaved runs of {args.seconds:g} s; machine: {os.cpu_count()} CPUs, "
           f"Python {sys.version.split()[0]}, load average {os.getloadavg()[0]:.2f} at the end; daemon CPU "
           "and memory are the daemon's (the bench process and its bus worker processes); the emulator and the sender run in processes of their own; "
-          f"real-time threads {'off' if args.no_realtime else 'where permitted'})")
+          f"real-time threads {'off' if args.no_realtime else 'where permitted'}; "
+          f"worker = {args.worker}, input_service = {args.input_service})")
     return 0
 
 

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from loop import daemon_memory_mb, free_udp_port, robot_config  # noqa: E402  (bench/loop.py: the same robot)
+from loop import daemon_memory_mb, free_udp_port, robot_config, smaps_mb  # noqa: E402  (bench/loop.py: the same robot)
 
 from servoflow.daemon.demo_cmd import EmulatorProcess  # noqa: E402
 from servoflow.daemon.notify import LoopHealth, Notifier, Watchdog  # noqa: E402
@@ -71,6 +71,8 @@ class SoakResult:
     rss_end_mb: float = 0.0
     rss_growth_mb: float = 0.0
     rss_slope_mb_per_h: float = 0.0
+    rss_growth_halves_mb: tuple[float, float] = (0.0, 0.0)   # first / second half after warm-up
+    rss_by_process_mb: dict[str, tuple[float, float]] = field(default_factory=dict)  # after warm-up -> end
     bus_write_errors: int = 0
     bus_read_errors: int = 0
     inputs_accepted: int = 0
@@ -94,6 +96,10 @@ class SoakResult:
              f"(longest gap {self.watchdog_longest_gap_s:.2f} s)"),
             ("RSS after warm-up -> end", f"{self.rss_start_mb:.1f} -> {self.rss_end_mb:.1f} MB "
              f"({self.rss_growth_mb:+.2f} MB, slope {self.rss_slope_mb_per_h:+.2f} MB/h)"),
+            ("RSS growth in the first / second half", f"{self.rss_growth_halves_mb[0]:+.2f} / "
+             f"{self.rss_growth_halves_mb[1]:+.2f} MB"),
+            ("RSS by process", ", ".join(f"{name} {a:.1f} -> {b:.1f}" for name, (a, b)
+                                          in self.rss_by_process_mb.items()) + " MB"),
             ("bus write / read errors", f"{self.bus_write_errors} / {self.bus_read_errors}"),
             ("inputs accepted / rejected (sent)",
              f"{self.inputs_accepted} / {self.inputs_rejected} ({self.datagrams_sent})"),
@@ -136,6 +142,7 @@ def run_soak(seconds: float, *, rate: float = 500.0, watchdog: float = 5.0, samp
             stop = threading.Event()
             sent = [0]
             samples: list[tuple[float, float]] = []
+            by_process: list[tuple[float, dict[str, float]]] = []
             state: dict[str, Any] = {}
 
             def on_tick() -> None:
@@ -151,6 +158,7 @@ def run_soak(seconds: float, *, rate: float = 500.0, watchdog: float = 5.0, samp
                 if now >= state["next"]:
                     state["next"] += sample
                     samples.append((now - state["t0"], daemon_memory_mb(loop)[0]))
+                    by_process.append((now - state["t0"], process_rss_mb(loop)))
 
             names = [j.name for j in config.joints]
             sender = threading.Thread(target=_sender, args=(port, stop, names, sent), daemon=True)
@@ -205,7 +213,23 @@ def run_soak(seconds: float, *, rate: float = 500.0, watchdog: float = 5.0, samp
             t = np.array([a for a, _ in after])
             r = np.array([b for _, b in after])
             result.rss_slope_mb_per_h = float(np.polyfit(t, r, 1)[0] * 3600.0)
+        mid = after[len(after) // 2][1]
+        result.rss_growth_halves_mb = (mid - after[0][1], after[-1][1] - mid)
+    kept = [(t, m) for t, m in by_process if t >= warmup] or by_process[-1:]
+    if kept:
+        result.rss_by_process_mb = {name: (kept[0][1][name], kept[-1][1].get(name, math.nan))
+                                    for name in kept[0][1]}
     return result
+
+
+def process_rss_mb(loop: Any) -> dict[str, float]:
+    """RSS of the daemon process and of each bus worker process, by name."""
+    out = {"daemon": smaps_mb("self", "Rss")}
+    for name, worker in loop.workers.items():
+        pid = getattr(worker, "pid", None)
+        if pid is not None:
+            out[f"bus {name}"] = smaps_mb(pid, "Rss")
+    return out
 
 
 def _wait_running(daemon: Daemon, timeout: float = 30.0) -> None:

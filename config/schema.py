@@ -87,7 +87,7 @@ class BusConfig:
     baudrate: int
     feedback_hz: float = 50.0
     # "process": the bus's worker runs in a forked process of its own (no interpreter lock
-    # shared with the control loop, a few MB more memory); "thread": in the daemon's process; "auto":
+    # shared with the control loop, about 12 MB more memory); "thread": in the daemon's process; "auto":
     # a process from PROCESS_WORKER_HZ up (see daemon/bus_process.py, README).
     worker: str = "auto"
 

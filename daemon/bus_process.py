@@ -306,8 +306,8 @@ class ProcessBusWorker:
         """Fork the child and hand it its set-up (non-blocking: see :meth:`wait_ready`).
 
         A fork, not a fresh interpreter: the child shares the daemon's already imported
-        pages copy-on-write (numpy, the drivers, the SDKs), which costs a few MB instead of
-        ~20 MB per bus and starts in milliseconds. What a fork of a threaded process must
+        pages copy-on-write (numpy, the drivers, the SDKs), which costs about 12 MB (PSS)
+        per bus instead of about 25 MB (bench/loop.py) and starts in milliseconds. What a fork of a threaded process must
         not do, it does not: the child keeps only its three channel ends and the standard
         streams open, logs through a handler of its own, never returns into the daemon's
         code, freezes the inherited heap (no collection runs inherited finalizers) and

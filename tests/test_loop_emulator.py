@@ -11,7 +11,6 @@ import json
 import math
 import os
 import socket
-import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
@@ -30,6 +29,7 @@ from servoflow.daemon.targets import InputError, parse_json_message
 from servoflow.drivers.emulator import EmulatedRobot
 from servoflow.drivers.units import JointUnits
 
+from service_rig import DaemonThread
 from test_bad_input_corpus import JSON_CORPUS  # the shared corpus of bad messages
 
 
@@ -54,19 +54,13 @@ class Robot:
                                              input_service=input_service))
         self.emulator = EmulatedRobot(self.config).start()
         self.daemon = Daemon(self.config)
-        self.thread = threading.Thread(target=self.daemon.run, kwargs={"seconds": 120.0}, daemon=True)
-        self.thread.start()
-        deadline = time.monotonic() + 10.0
-        while self.daemon.state != "running":
-            assert self.daemon.state in ("created", "starting"), self.daemon.state
-            assert time.monotonic() < deadline, "daemon did not start"
-            time.sleep(0.01)
+        self.runner = DaemonThread(self.daemon, seconds=120.0)
         assert self.daemon.inputs is not None
         self.addr = {i.name: i.address for i in self.daemon.inputs.inputs}
 
     def close(self) -> None:
-        self.daemon.request_stop("tests done")
-        self.thread.join(5.0)
+        self.runner.stop()
+        assert not self.runner.errors, self.runner.errors
         self.emulator.stop()
         os.close(self.master)
         os.close(self._slave)

@@ -4,8 +4,6 @@ copy of config/demo.toml in a temporary folder, so --save has a real, commented 
 No target stream runs: the tests send what they need."""
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,6 +14,8 @@ from servoflow.daemon.control import request
 from servoflow.daemon.demo_cmd import demo_config_path
 from servoflow.daemon.runtime import Daemon
 from servoflow.drivers.emulator import EmulatedRobot
+
+from service_rig import DaemonThread
 
 
 class TuneRobot:
@@ -28,13 +28,7 @@ class TuneRobot:
         self.socket = self.config.daemon.control_socket
         self.emulator = EmulatedRobot(self.config).start()
         self.daemon = Daemon(self.config)
-        self.thread = threading.Thread(target=self.daemon.run, kwargs={"seconds": 300.0}, daemon=True)
-        self.thread.start()
-        deadline = time.monotonic() + 10.0
-        while self.daemon.state != "running":
-            assert self.daemon.state in ("created", "starting"), self.daemon.state
-            assert time.monotonic() < deadline, "daemon did not start"
-            time.sleep(0.01)
+        self.runner = DaemonThread(self.daemon, seconds=300.0)
 
     def call(self, cmd: str, **fields: object) -> dict:
         return request(self.socket, {"cmd": cmd, **fields})
@@ -47,8 +41,7 @@ class TuneRobot:
         return float(f.f[k]), float(f.zeta[k]), float(f.r[k])
 
     def close(self) -> None:
-        self.daemon.request_stop("tests done")
-        self.thread.join(5.0)
+        self.runner.stop()
         self.emulator.stop()
 
 

@@ -29,8 +29,9 @@ JOINTS = ("shoulder", "elbow", "wrist")
 
 
 class Live:
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, input_service: str = "thread") -> None:
         base = config(tuple(joint(n, i + 1) for i, n in enumerate(JOINTS)), rate=250.0)
+        base = replace(base, daemon=replace(base.daemon, input_service=input_service))
         inputs = (
             InputConfig(type="udp", bind="127.0.0.1:0", name="udp", max_rate_hz=100000.0),
             InputConfig(type="tcp", bind="127.0.0.1:0", name="tcp", max_rate_hz=100000.0),
@@ -80,9 +81,11 @@ def read_lines(sock: socket.socket, n: int) -> list[bytes]:
     return lines[:-1]
 
 
-@pytest.fixture(scope="module")
-def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
-    lv = Live(tmp_path_factory.mktemp("fuzz"))
+# Both ways of serving the inputs: their own selector thread, and the loop thread's pass.
+@pytest.fixture(scope="module", params=["thread", "loop"])
+def live(tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Iterator[Live]:
+    lv = Live(tmp_path_factory.mktemp("fuzz"), input_service=request.param)
+    assert lv.daemon.inputs is not None and lv.daemon.inputs.served_from_loop == (request.param == "loop")
     yield lv
     lv.close()
 
