@@ -1,6 +1,9 @@
 """Shared pytest settings."""
 from __future__ import annotations
 
+import gc
+
+import pytest
 from hypothesis import HealthCheck, settings
 
 # Property tests are derandomised so every run (CI or a developer's) sees the same examples.
@@ -8,3 +11,15 @@ settings.register_profile(
     "servoflow", derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 settings.load_profile("servoflow")
+
+
+@pytest.fixture(autouse=True)
+def _short_gc_pauses() -> None:
+    """Collect, then freeze what survives, before each test. The emulator answers from a
+    thread of this process, so a collection pause holds its reply back while the driver's
+    deadline runs on, and a full collection of the session's heap took 112 ms, longer than
+    the emulator tests' 100 ms reply margin. Frozen objects are not scanned again, so a pause
+    inside a test covers that test's own objects only. (A daemon's GcPolicy unfreezes the
+    heap when it stops; the next test's collection is then a full one, outside any test.)"""
+    gc.collect()
+    gc.freeze()

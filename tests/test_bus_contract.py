@@ -33,9 +33,10 @@ SERVOS: dict[str, dict[int, str]] = {
     "feetech-scs": {1: "SCS0009", 2: "SCS0009", 3: "SCS0009"},
 }
 SYNC_WRITE = 0x83
-# Reply deadlines in these tests: generous against scheduling hiccups on a loaded CI box,
-# still short enough that a missing servo costs only tens of milliseconds.
-MARGIN_S = 0.1
+# Reply deadlines in these tests: the emulator answers from a thread of the test process,
+# so a collection pause or a loaded CI box holds a reply back (0.1 s was exceeded twice in
+# full runs, once while a soak loaded both cores); a missing servo costs this much per read.
+MARGIN_S = 0.25
 
 
 class FakeClock:

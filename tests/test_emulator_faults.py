@@ -76,7 +76,12 @@ def test_drop_rate_statistics(p2) -> None:
     assert decisions == expected_drops(7, 0.25, 100)   # the seeded RNG decides, draw by draw
     assert 25 - 13 <= sum(decisions) <= 25 + 13         # 3 sigma of Binomial(100, 0.25)
     assert bus.traffic.faults.dropped == sum(decisions)
-    assert bus.traffic.replies == 100 - sum(decisions)  # every other reply went out
+    # every other reply went out (counted just after its bytes are written: the last one
+    # may have been read here a moment before the emulator's thread counts it)
+    deadline = time.monotonic() + 2.0
+    while bus.traffic.replies < 100 - sum(decisions) and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert bus.traffic.replies == 100 - sum(decisions)
     # ... and a dropped reply is a timeout to the SDK (its 34 ms is plenty for one that
     # is not there at all; only late replies would make this flaky, and none is asked for).
     bus.faults.drop_rate = 1.0
