@@ -307,11 +307,11 @@ class ProcessBusWorker:
 
         A fork, not a fresh interpreter: the child shares the daemon's already imported
         pages copy-on-write (numpy, the drivers, the SDKs), which costs about 12 MB (PSS)
-        per bus instead of about 25 MB (bench/loop.py) and starts in milliseconds. What a fork of a threaded process must
-        not do, it does not: the child keeps only its three channel ends and the standard
-        streams open, logs through a handler of its own, never returns into the daemon's
-        code, freezes the inherited heap (no collection runs inherited finalizers) and
-        leaves with ``os._exit``."""
+        per bus instead of about 25 MB (bench/loop.py) and starts in milliseconds. What a
+        fork of a threaded process must not do, it does not: the child keeps only its three
+        channel ends and the standard streams open, logs through a handler of its own,
+        never returns into the daemon's code, freezes the inherited heap (no collection
+        runs inherited finalizers) and leaves with ``os._exit``."""
         ctl_parent, ctl_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         goal_parent, goal_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         rep_parent, rep_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)

@@ -220,6 +220,10 @@ class InputManager:
         selector = self._selector
         if selector is None or not self._served_from_loop:
             return 0
+        events = selector.select(0)
+        if not events:      # most ticks: nothing arrived, so no budget to take or spend
+            self._maybe_sweep()
+            return 0
         start = time.monotonic()
         if self._budget.wait_time(start) > 0:
             self.throttled += 1
@@ -229,14 +233,15 @@ class InputManager:
         handled = 0
         busy = True
         while busy:
-            events = selector.select(0)
-            busy = bool(events)
             for key, mask in events:
                 self._dispatch(key, mask)
                 handled += 1
                 if time.monotonic() >= end:
                     busy = False
                     break
+            if busy:
+                events = selector.select(0)
+                busy = bool(events)
         self._budget.spend(self._handled() - before, time.monotonic())
         self._maybe_sweep()
         return handled
