@@ -3,6 +3,7 @@ name what needs a restart, keep the old config when the new file is bad."""
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -143,11 +144,17 @@ def test_requests_coalesce(robot) -> None:
     edit(path, "f = 2.0", "f = 3.0")
     for _ in range(5):
         reloader.request()
-    for _ in range(5000):
+    # The validation runs on a helper thread, the swap between two ticks: tick until it has
+    # been applied and the helper is done (real time bounds it, not a tick count: on a loaded
+    # machine the simulated ticks outrun the helper), then once more for a second, coalesced
+    # reload the helper may have queued meanwhile.
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
         rig.loop.tick()
-        if reloader._thread is not None and not reloader._thread.is_alive():
+        if reloader.reloads >= 1 and (reloader._thread is None or not reloader._thread.is_alive()):
             break
     reloader.join(2.0)
+    rig.loop.tick()
     assert 1 <= reloader.reloads <= 2
     assert rig.loop.joint_params("shoulder")["f"] == 3.0
     assert np.isfinite(rig.loop.commanded).all()
