@@ -15,7 +15,7 @@ changes, and it must pass the full config validation.
 
 Writing is atomic: a temporary file in the same folder, fsync, rename over the original,
 fsync of the folder. A crash, a full disk or an invalid value leaves the old file exactly as
-it was. If the file changes on disk while we work (an editor saved it), or since the caller
+it was; the temporary file a killed save leaves behind is removed by the next save. If the file changes on disk while we work (an editor saved it), or since the caller
 loaded it (``expected_digest``), the save is refused rather than merged.
 """
 from __future__ import annotations
@@ -23,10 +23,12 @@ from __future__ import annotations
 import contextlib
 import copy
 import errno
+import fcntl
 import hashlib
 import math
 import os
 import re
+import stat
 import tempfile
 import tomllib
 from collections.abc import Callable, Mapping
@@ -36,7 +38,7 @@ from typing import Any
 
 import tomlkit
 
-from servoflow.config.loader import ConfigError, parse_config, toml_syntax_error
+from servoflow.config.loader import ConfigError, parse_config, read_config_file, toml_syntax_error
 from servoflow.config.schema import RobotConfig
 
 Value = bool | int | float | str | None  # None removes the key (the default applies again)
@@ -307,10 +309,9 @@ def _scan(line: str, depth: int, string: str | None) -> tuple[int, str | None]:
 
 def _read(name: str, real: Path) -> tuple[bytes, os.stat_result]:
     try:
-        with open(real, "rb") as f:
-            return f.read(), os.fstat(f.fileno())
-    except OSError as e:
-        raise ConfigEditError(name, "", f"cannot read: {e.strerror or e}") from None
+        return read_config_file(real)
+    except ConfigError as e:
+        raise ConfigEditError(name, "", e.reason) from None
 
 
 def _replace_atomically(name: str, real: Path, data: bytes, before: os.stat_result,
@@ -327,22 +328,26 @@ def _install(name: str, real: Path, data: bytes, mode: int, owner: tuple[int, in
              commit: Callable[[str], None], unchanged: str) -> None:
     """Write ``data`` to a temporary file next to ``real`` (synced, with ``mode`` and
     ``owner``), then ``commit(tmp)`` puts it in place. On any failure the temporary file
-    goes and ``real`` is as it was; OSErrors become :class:`ConfigEditError`."""
+    goes and ``real`` is as it was; OSErrors become :class:`ConfigEditError`.
+
+    The temporary file stays locked (flock) from creation until its name is gone, so a
+    temporary file of ours that nobody holds locked belongs to a saver that was killed;
+    each save removes those for the same file (:func:`_sweep_stale`)."""
     folder = real.parent
     try:
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{real.name}.", suffix=".tmp")
+        fd, tmp = _locked_temp(real)
     except OSError as e:
         raise ConfigEditError(name, "", f"cannot save next to the file: {e.strerror or e}"
                               f"{unchanged}") from None
     try:
-        with os.fdopen(fd, "wb") as f:
+        _sweep_stale(real)
+        with os.fdopen(fd, "wb", closefd=False) as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-            os.fchmod(f.fileno(), mode)
-            if owner is not None:
-                with contextlib.suppress(PermissionError):  # only root can give files away
-                    os.fchown(f.fileno(), *owner)
+        os.fsync(fd)
+        os.fchmod(fd, mode)
+        if owner is not None:
+            with contextlib.suppress(PermissionError):  # only root can give files away
+                os.fchown(fd, *owner)
         commit(tmp)
     except OSError as e:
         if isinstance(e, FileExistsError):
@@ -351,7 +356,76 @@ def _install(name: str, real: Path, data: bytes, mode: int, owner: tuple[int, in
     finally:
         with contextlib.suppress(OSError):
             os.unlink(tmp)  # still there unless it was renamed into place
+        os.close(fd)  # drops the lock, only once the name is gone
     _fsync_dir(folder)
+
+
+def _temp_pattern(real: Path) -> re.Pattern[str]:
+    """Names of our temporary files for ``real``: what ``tempfile.mkstemp`` makes from the
+    prefix and suffix :func:`_locked_temp` gives it (8 of ``[a-z0-9_]`` in between)."""
+    return re.compile(re.escape(f".{real.name}.") + r"[a-z0-9_]{8}" + re.escape(".tmp"))
+
+
+def _locked_temp(real: Path) -> tuple[int, str]:
+    """A new temporary file beside ``real``, created and then flock-ed by us.
+
+    In the moment between creating and locking, another saver's sweep may find the file
+    unlocked and remove it. A sweeper unlinks only while it holds the lock, so once our lock
+    is granted the name is either still our file or already gone; if gone, try a new name."""
+    for _ in range(8):
+        fd, tmp = tempfile.mkstemp(dir=real.parent, prefix=f".{real.name}.", suffix=".tmp")
+        try:
+            if not _lock(fd, block=True) or _same_file(tmp, os.fstat(fd)):
+                return fd, tmp  # (unlockable filesystems: sweepers leave every file alone)
+        except BaseException:
+            os.close(fd)
+            raise
+        os.close(fd)
+    raise OSError(errno.EAGAIN, "temporary files keep vanishing")
+
+
+def _sweep_stale(real: Path) -> None:
+    """Remove the temporary files of ours for ``real`` whose writer is gone (nobody holds
+    their lock). Names that merely look alike, other files' temporaries, links and special
+    files are never touched."""
+    pattern = _temp_pattern(real)
+    try:
+        with os.scandir(real.parent) as entries:
+            names = [e.name for e in entries if pattern.fullmatch(e.name)]
+    except OSError:
+        return
+    for entry in names:
+        path = os.path.join(real.parent, entry)
+        with contextlib.suppress(OSError):  # gone meanwhile, or not ours to read
+            if not stat.S_ISREG(os.lstat(path).st_mode):
+                continue
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+            try:
+                info = os.fstat(fd)
+                # Still the file we locked: unlink while holding the lock, so a writer that
+                # created it and waits for the lock finds the name gone.
+                if stat.S_ISREG(info.st_mode) and _lock(fd, block=False) and _same_file(path, info):
+                    os.unlink(path)
+            finally:
+                os.close(fd)
+
+
+def _lock(fd: int, *, block: bool) -> bool:
+    """flock(LOCK_EX) on ``fd``: False if another open file holds it (without ``block``) or
+    the filesystem cannot lock."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX if block else fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
+
+
+def _same_file(path: str, info: os.stat_result) -> bool:
+    try:
+        now = os.lstat(path)
+    except FileNotFoundError:
+        return False
+    return (now.st_dev, now.st_ino) == (info.st_dev, info.st_ino)
 
 
 def _check_unchanged(name: str, real: Path, before: os.stat_result, digest: str) -> None:
@@ -360,8 +434,8 @@ def _check_unchanged(name: str, real: Path, before: os.stat_result, digest: str)
         now = os.stat(real)
         same = (now.st_ino, now.st_size, now.st_mtime_ns) == (before.st_ino, before.st_size,
                                                                before.st_mtime_ns)
-        same = same and hashlib.sha256(real.read_bytes()).hexdigest() == digest
-    except FileNotFoundError:
+        same = same and hashlib.sha256(read_config_file(real)[0]).hexdigest() == digest
+    except (FileNotFoundError, ConfigError):
         same = False
     if not same:
         raise FileChanged(name, "", "changed on disk while saving; nothing written "

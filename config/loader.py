@@ -11,7 +11,9 @@ import dataclasses
 import difflib
 import hashlib
 import math
+import os
 import re
+import stat
 import tomllib
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -104,13 +106,70 @@ class ConfigError(ValueError):
         return f"{self.file}: {len(self.errors)} problems:\n{lines}"
 
 
-def load_config(path: str | Path) -> RobotConfig:
-    """Read, parse and validate the robot file at ``path``."""
+# Largest robot file we read: the shipped examples are under 4 KB, and parsing a MiB of
+# dense TOML already takes about 0.3 s (during a reload, beside the running loop).
+MAX_CONFIG_BYTES = 1 << 20
+_READ_CHUNK = 1 << 16
+
+
+def read_config_file(path: str | Path) -> tuple[bytes, os.stat_result]:
+    """The bytes of the robot file at ``path`` and its ``fstat``; every reader of a robot
+    file (load, reload, check, saves) goes through here.
+
+    Only a regular file of at most :data:`MAX_CONFIG_BYTES` is read, and never more than
+    that many bytes, even if it grows while being read: a device, FIFO or runaway file is
+    refused with a :class:`ConfigError` naming the file instead of filling memory.
+    """
     name = str(path)
     try:
-        data = Path(path).read_bytes()
+        # stat before open: opening a serial device or a FIFO has effects of its own
+        # (a modem-control toggle, waiting for a writer).
+        _check_readable(name, os.stat(path))
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
     except OSError as e:
         raise ConfigError(name, "", f"cannot read: {e.strerror or e}") from None
+    try:
+        info = os.fstat(fd)
+        _check_readable(name, info)  # the path may have been swapped since the stat
+        chunks: list[bytes] = []
+        total = 0
+        while chunk := os.read(fd, min(_READ_CHUNK, MAX_CONFIG_BYTES + 1 - total)):
+            chunks.append(chunk)
+            total += len(chunk)
+            if total > MAX_CONFIG_BYTES:
+                raise ConfigError(name, "", f"grew beyond {_size_limit()} while being read; "
+                                  "a robot file may not be larger")
+    except OSError as e:
+        raise ConfigError(name, "", f"cannot read: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+    return b"".join(chunks), info
+
+
+def _check_readable(name: str, info: os.stat_result) -> None:
+    if not stat.S_ISREG(info.st_mode):
+        raise ConfigError(name, "", f"is {_file_kind(info.st_mode)}, not a regular file; "
+                          "give the path of the robot's TOML file")
+    if info.st_size > MAX_CONFIG_BYTES:
+        raise ConfigError(name, "", f"is {info.st_size} bytes; a robot file may be at most "
+                          f"{_size_limit()}")
+
+
+def _size_limit() -> str:
+    return f"{MAX_CONFIG_BYTES} bytes ({MAX_CONFIG_BYTES >> 20} MiB)"
+
+
+def _file_kind(mode: int) -> str:
+    kinds = ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
+             (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"),
+             (stat.S_ISSOCK, "a socket"))
+    return next((kind for test, kind in kinds if test(mode)), "a special file")
+
+
+def load_config(path: str | Path) -> RobotConfig:
+    """Read (:func:`read_config_file`), parse and validate the robot file at ``path``."""
+    name = str(path)
+    data, _ = read_config_file(path)
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -411,7 +470,10 @@ class _Parser:
                 t.error("feedback_hz", f"must be at most daemon.rate_hz ({rate:g}), got {feedback!r}")
                 feedback = None
             worker = t.string("worker", "auto", choices=s.BUS_WORKERS)
+            allow_remote = t.boolean("allow_remote", False)
             t.finish()
+            if port is not None and not _url_stays_local(t, "port", port, allow_remote, "bus"):
+                port = None
             if name is not None:
                 if name in names:
                     t.error("name", f"duplicate bus name (also {names[name]})")
@@ -420,13 +482,14 @@ class _Parser:
                 if port in ports:
                     t.error("port", f"already used by {ports[port]}; one bus per port")
                 ports.setdefault(port, t.path)
-            if None in (name, protocol, port, baudrate, worker) or (t.has("feedback_hz") and feedback is None):
+            if None in (name, protocol, port, baudrate, worker, allow_remote) or (
+                    t.has("feedback_hz") and feedback is None):
                 continue
             if feedback is None:
                 feedback = min(50.0, rate) if rate is not None else 50.0
             out.append(s.BusConfig(name=name, protocol=protocol, port=port,  # type: ignore[arg-type]
                                    baudrate=baudrate, feedback_hz=feedback,  # type: ignore[arg-type]
-                                   worker=worker))  # type: ignore[arg-type]
+                                   worker=worker, allow_remote=allow_remote))  # type: ignore[arg-type]
         return tuple(out)
 
     def joints(
@@ -668,6 +731,8 @@ class _Parser:
                     t.error("bind", "is the control socket's path (daemon.control_socket)")
             if kind == "serial" and bind in bus_ports:
                 t.error("bind", f"is the port of bus {bus_ports[bind]!r}")
+            if kind == "serial" and not _url_stays_local(t, "bind", bind, allow_remote, "input"):
+                continue
             if where.host is not None and not s.is_loopback(where.host) and allow_remote is False:
                 t.error("bind", f"{where.host!r} is not a loopback address, so other machines could "
                         "drive the robot; set allow_remote = true on this input if that is intended")
@@ -738,6 +803,43 @@ class _Parser:
             if j.park is None:
                 self.ctx.error(f"{self.labels[j.name]}.park",
                                f"missing: {policy} needs a park pose on every joint")
+
+
+def _url_stays_local(t: _Table, key: str, port: str, allow_remote: bool | None, what: str) -> bool:
+    """False (with the problem recorded) for a malformed pyserial URL, and for one that
+    reaches another machine without ``allow_remote = true`` on the ``what`` (bus or input)."""
+    try:
+        host = s.port_host(port)
+    except ValueError as e:
+        t.error(key, str(e))
+        return False
+    if host is not None and not s.is_loopback(host) and allow_remote is False:
+        t.error(key, f"{port!r} connects to {host!r}, another machine, and whoever controls that "
+                f"end drives the servos; set allow_remote = true on this {what} if that is intended")
+        return False
+    return True
+
+
+def remote_endpoints(config: RobotConfig, *, listening: bool = True) -> tuple[str, ...]:
+    """A warning for each address of ``config`` that reaches beyond this machine (all carry
+    ``allow_remote = true``, or the config would not have loaded). ``listening=False`` leaves
+    out network input binds: the inputs warn about those themselves when they bind."""
+    out: list[str] = []
+    for b in config.buses:
+        host = s.port_host(b.port)
+        if host is not None and not s.is_loopback(host):
+            out.append(f"bus {b.name!r}: port {b.port!r} connects to {host}: whoever controls "
+                       "that end drives the servos")
+    for i in config.inputs:
+        if i.type == "serial":
+            host = s.port_host(i.bind)
+            if host is not None and not s.is_loopback(host):
+                out.append(f"input {i.name!r}: {i.bind!r} connects to {host}: whoever controls "
+                           "that end can move the robot")
+        elif listening and i.host is not None and not s.is_loopback(i.host):
+            out.append(f"input {i.name!r}: listening on non-loopback address {i.bind}: anyone "
+                       "who can reach it can move the robot")
+    return tuple(out)
 
 
 def _declared(items: list[_Table]) -> set[str]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ipaddress
 import re
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -90,6 +91,8 @@ class BusConfig:
     # shared with the control loop, about 12 MB more memory); "thread": in the daemon's process; "auto":
     # a process from PROCESS_WORKER_HZ up (see daemon/bus_process.py, README).
     worker: str = "auto"
+    # A port URL that reaches another machine (socket://, rfc2217://) must say so explicitly.
+    allow_remote: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -290,6 +293,42 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False  # any other host name may resolve to a public address
+
+
+# pyserial's URL schemes (serial.serial_for_url) by where they lead: the ones naming a
+# host and port, and the ones that stay on this machine (a device, a regexp over local
+# ports, an in-memory loop, a USB HID bridge). spy:// wraps another port and is unwrapped.
+REMOTE_URL_SCHEMES: tuple[str, ...] = ("socket", "rfc2217")
+LOCAL_URL_SCHEMES: tuple[str, ...] = ("loop", "hwgrep", "alt", "cp2110")
+
+
+def port_host(port: str) -> str | None:
+    """The host a serial port or pyserial URL connects to, None for one on this machine.
+
+    Nothing is resolved: the caller decides with :func:`is_loopback`, so any host name but
+    ``localhost`` counts as another machine. ValueError names what is wrong with a URL
+    (unknown scheme, no host or port).
+    """
+    scheme, sep, rest = port.partition("://")
+    if not sep:
+        return None  # a device path
+    scheme = scheme.lower()
+    if scheme == "spy":
+        inner = urllib.parse.urlsplit(port)
+        return port_host(inner.netloc + inner.path)  # what pyserial opens under the spy
+    if scheme in LOCAL_URL_SCHEMES:
+        return None
+    if scheme not in REMOTE_URL_SCHEMES:
+        known = ", ".join(f"{k}://" for k in ("spy", *REMOTE_URL_SCHEMES, *LOCAL_URL_SCHEMES))
+        raise ValueError(f"unknown pyserial URL scheme {scheme + '://'!r} (known: {known})")
+    parts = urllib.parse.urlsplit(port)
+    try:
+        number = parts.port
+    except ValueError:
+        number = None
+    if not parts.hostname or number is None:
+        raise ValueError(f"expected '{scheme}://host:port', got {port!r}")
+    return parts.hostname
 
 
 _HOSTNAME = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9-]{1,63}(?<!-))*")

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 COMMANDS: tuple[str, ...] = (
     "servoflow.daemon.demo_cmd",
     "servoflow.daemon.run_cmd",
+    "servoflow.daemon.check_cmd",
     "servoflow.daemon.status_cmd",
     "servoflow.daemon.reboot_cmd",
     "servoflow.daemon.preview_cmd",

@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from servoflow.config.loader import ConfigError, load_config
+    from servoflow.config.loader import ConfigError, load_config, remote_endpoints
     from servoflow.drivers.errors import BusError
 
     from .control import SocketInUse
@@ -37,6 +37,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if not args.verbose:  # -v on the command line wins over the config's log_level
         logging.getLogger().setLevel(getattr(logging, config.daemon.log_level.upper(), logging.INFO))
+    for warning in remote_endpoints(config, listening=False):  # inputs warn as they bind
+        log.warning("%s", warning)
     daemon = Daemon(config, control_socket=args.socket)
     try:
         reason = daemon.run(seconds=args.seconds)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import difflib
 import errno
 import os
+import re
 import shutil
 import stat
 from pathlib import Path
@@ -309,3 +310,119 @@ def test_line_editor_is_not_fooled_by_strings_comments_and_multiline_values() ->
     assert lines[lines.index("f = 3.0") - 1] == "]"  # after the whole multi-line array
     with pytest.raises(ConfigEditError, match="spans several lines"):
         edit._edit("t.toml", TRICKY, {("group", "g"): {"joints": "a"}})
+
+
+# -- temporary files of killed saves ----------------------------------------------------------
+
+KILLED_SAVES = """
+import os, signal, sys
+from servoflow.config import edit
+
+def killed(*args):
+    os.kill(os.getpid(), signal.SIGKILL)  # between the temporary file and the rename
+
+os.replace = killed
+for _ in range(int(sys.argv[2])):
+    pid = os.fork()
+    if pid == 0:
+        edit.update_joint_keys(sys.argv[1], "elbow", {"f": 2.5})
+        os._exit(0)  # not reached
+    os.waitpid(pid, 0)
+"""
+
+
+OUR_TEMPORARY = r"\.robot\.toml\.[a-z0-9_]{8}\.tmp"  # tempfile.mkstemp's names
+
+
+def temporaries(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith(".robot.toml."))
+
+
+def test_next_save_removes_what_killed_saves_left(arm: Path) -> None:
+    import subprocess
+    import sys
+
+    before = arm.read_bytes()
+    subprocess.run([sys.executable, "-c", KILLED_SAVES, str(arm), "3"], check=True, timeout=60)
+    litter = temporaries(arm.parent)
+    # Each killed save had already removed its predecessor's file: they cannot pile up.
+    assert len(litter) == 1 and re.fullmatch(OUR_TEMPORARY, litter[0])
+    assert arm.read_bytes() == before
+    update_joint_keys(arm, "elbow", {"zeta": 0.7})
+    assert leftovers(arm.parent) == []
+    config = load_config(arm)
+    assert (config.joint("elbow").zeta, config.joint("elbow").f) == (0.7, 2.0)
+
+
+def test_a_live_saver_keeps_its_temporary_file(arm: Path) -> None:
+    """Another saver's temporary file is locked while it writes: the sweep leaves it."""
+    import fcntl
+
+    live = arm.parent / ".robot.toml.live0001.tmp"
+    live.write_bytes(b"half written")
+    with open(live, "rb") as held:
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)
+        update_joint_keys(arm, "elbow", {"f": 2.5})
+        assert live.read_bytes() == b"half written"
+    update_joint_keys(arm, "elbow", {"f": 2.75})  # its writer is gone now
+    assert leftovers(arm.parent) == []
+
+
+def test_the_writer_holds_its_lock_until_the_rename(arm: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import fcntl
+
+    real_replace = os.replace
+    checked: list[str] = []
+
+    def other_saver_sweeps_first(src: str, dst: Path) -> None:
+        edit._sweep_stale(Path(dst))  # what a concurrent save does at this moment
+        assert os.path.exists(src)
+        with open(src, "rb") as f, pytest.raises(BlockingIOError):
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        checked.append(os.path.basename(src))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", other_saver_sweeps_first)
+    update_joint_keys(arm, "elbow", {"f": 2.5})
+    assert len(checked) == 1 and re.fullmatch(OUR_TEMPORARY, checked[0])
+    assert load_config(arm).joint("elbow").f == 2.5 and leftovers(arm.parent) == []
+
+
+def test_a_temporary_file_swept_before_it_was_locked_is_replaced(
+        arm: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The moment between creating and locking: a sweep removes the unlocked file, the
+    writer notices the name is gone and starts over with a new one."""
+    real_mkstemp = edit.tempfile.mkstemp
+    made: list[str] = []
+
+    def swept_at_once(**kwargs: str) -> tuple[int, str]:
+        fd, tmp = real_mkstemp(**kwargs)
+        made.append(tmp)
+        if len(made) == 1:
+            edit._sweep_stale(arm)
+            assert not os.path.exists(tmp)
+        return fd, tmp
+
+    monkeypatch.setattr(edit.tempfile, "mkstemp", swept_at_once)
+    update_joint_keys(arm, "elbow", {"f": 2.5})
+    assert len(made) == 2
+    assert load_config(arm).joint("elbow").f == 2.5 and leftovers(arm.parent) == []
+
+
+def test_files_that_only_look_like_ours_are_never_touched(arm: Path) -> None:
+    folder = arm.parent
+    lookalikes = [".robot.toml.abcdefgh.tmp.bak", "robot.toml.abcdefgh.tmp",
+                  ".robot.toml.abcdefg.tmp", ".robot.toml.abcdefghi.tmp", ".robot.toml.ABCDEFGH.tmp",
+                  ".robot.tomlx.abcdefgh.tmp", ".arm.toml.abcdefgh.tmp", ".robot.toml.abcdefgh.tmpx",
+                  ".robot.toml.abcdefgh.TMP", ".robot.toml.abc-efgh.tmp"]
+    for n in lookalikes:
+        (folder / n).write_text(n)
+    (folder / "target.txt").write_text("keep")
+    (folder / ".robot.toml.symlink0.tmp").symlink_to(folder / "target.txt")
+    (folder / ".robot.toml.folder00.tmp").mkdir()
+    update_joint_keys(arm, "elbow", {"f": 2.5})
+    assert all((folder / n).read_text() == n for n in lookalikes)
+    assert (folder / ".robot.toml.symlink0.tmp").is_symlink()
+    assert (folder / "target.txt").read_text() == "keep"
+    assert (folder / ".robot.toml.folder00.tmp").is_dir()
+    assert load_config(arm).joint("elbow").f == 2.5
