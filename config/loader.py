@@ -814,8 +814,9 @@ def _url_stays_local(t: _Table, key: str, port: str, allow_remote: bool | None, 
         t.error(key, str(e))
         return False
     if host is not None and not s.is_loopback(host) and allow_remote is False:
+        risk = "drives the servos" if what == "bus" else "can move the robot"
         t.error(key, f"{port!r} connects to {host!r}, another machine, and whoever controls that "
-                f"end drives the servos; set allow_remote = true on this {what} if that is intended")
+                f"end {risk}; set allow_remote = true on this {what} if that is intended")
         return False
     return True
 

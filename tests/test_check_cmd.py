@@ -13,47 +13,17 @@ import pytest
 from servoflow.config import example_config
 from servoflow.daemon.cli import main
 
+from test_config_files import ROBOT as ONE_JOINT
+
 UNIT = Path(__file__).resolve().parent.parent / "config" / "servoflow.service"
 
-ROBOT = """\
-[daemon]
-rate_hz = 250
-control_socket = "run/control.sock"
-
-[[bus]]
-name = "arm"
-protocol = "dynamixel2"
-port = "/dev/serial/by-id/no-such-adapter"
-baudrate = 1000000
-
-[[joint]]
-name = "shoulder"
-bus = "arm"
-id = 1
-min = -90.0
-max = 90.0
-f = 2.0
-zeta = 0.8
-r = 0.0
-
-[[joint]]
-name = "elbow"
-bus = "arm"
-id = 2
-min = -90.0
-max = 90.0
-f = 2.0
-zeta = 0.8
-r = 0.0
-
-[[input]]
-type = "unix"
-bind = "run/targets.sock"
-
-[[input]]
-type = "udp"
-bind = "127.0.0.1:0"
-"""
+# test_config_files' one-joint robot, with a second joint, two inputs and paths of its own
+ROBOT = (ONE_JOINT.replace("rate_hz = 100", 'rate_hz = 250\ncontrol_socket = "run/control.sock"')
+         .replace('"/dev/ttyUSB0"', '"/dev/serial/by-id/no-such-adapter"')
+         + "\n" + ONE_JOINT[ONE_JOINT.index("[[joint]]"):].replace('"elbow"', '"wrist"')
+         .replace("id = 1", "id = 2")
+         + '\n[[input]]\ntype = "unix"\nbind = "run/targets.sock"\n'
+         + '\n[[input]]\ntype = "udp"\nbind = "127.0.0.1:0"\n')
 
 
 def check(path: Path, capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
@@ -82,8 +52,8 @@ def test_every_problem_is_listed_with_file_key_and_reason(tmp_path: Path,
     assert code == 2 and out == ""
     assert err.splitlines() == [
         f"{path}: daemon.rate_hz: must be between 1 and 2000, got 9000",
-        f"{path}: joint[0] 'shoulder'.zeta: missing required key",
-        f"{path}: joint[0] 'shoulder'.zetta: unknown key; did you mean 'zeta'?",
+        f"{path}: joint[0] 'elbow'.zeta: missing required key",
+        f"{path}: joint[0] 'elbow'.zetta: unknown key; did you mean 'zeta'?",
         f"{path}: input[1].bind: '0.0.0.0' is not a loopback address, so other machines could "
         "drive the robot; set allow_remote = true on this input if that is intended",
         f"servoflow check: {path}: refused, 4 problems",
@@ -125,7 +95,7 @@ def test_console_script_entry_point(tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-m", "servoflow.daemon.cli", "check", "-c", str(path)],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and done.stdout == ""
-    assert f"{path}: joint[0] 'shoulder'.f: must be greater than 0, got 0" in done.stderr
+    assert f"{path}: joint[0] 'elbow'.f: must be greater than 0, got 0" in done.stderr
 
 
 def unit_lines(key: str) -> list[str]:

@@ -8,6 +8,7 @@ import re
 import shutil
 import stat
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -395,7 +396,7 @@ def test_a_temporary_file_swept_before_it_was_locked_is_replaced(
     real_mkstemp = edit.tempfile.mkstemp
     made: list[str] = []
 
-    def swept_at_once(**kwargs: str) -> tuple[int, str]:
+    def swept_at_once(**kwargs: Any) -> tuple[int, str]:
         fd, tmp = real_mkstemp(**kwargs)
         made.append(tmp)
         if len(made) == 1:

@@ -189,7 +189,7 @@ def test_remote_serial_input_needs_allow_remote() -> None:
     text = doc_with(inputs=[{"type": "serial", "bind": "socket://10.9.8.7:7000"}])
     assert problems(text) == [(
         "input[0].bind", "'socket://10.9.8.7:7000' connects to '10.9.8.7', another machine, and "
-        "whoever controls that end drives the servos; set allow_remote = true on this input if "
+        "whoever controls that end can move the robot; set allow_remote = true on this input if "
         "that is intended")]
     allowed = parse_config(doc_with(inputs=[{"type": "serial", "bind": "socket://10.9.8.7:7000",
                                              "allow_remote": True, "name": "bridge"}]))
