@@ -27,7 +27,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bus.py
 	$(BIN)/python bench/scan.py
 	$(BIN)/python bench/loop.py
-	$(BIN)/python bench/soak.py --seconds 60   # a short soak; README figures come from longer runs
+	$(BIN)/python bench/soak.py --seconds 60   # a short soak; bench/README.md figures come from longer runs
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -20,7 +20,7 @@ are outside the driver's process: sharing the driver's interpreter, its serving 
 competes for the GIL right when the driver wants it back after each syscall, and those
 hand-overs land in the driver thread's CPU time (``--emulator thread`` measures that way).
 
-Prints a markdown table (the README's bench-bus section is a copy of it).
+Prints a markdown table (bench/README.md, "Bus drivers", is a copy of it).
 """
 from __future__ import annotations
 

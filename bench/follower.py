@@ -1,6 +1,6 @@
 """Per-update cost of the follower (every integrator) against Ruckig, and of the stream shaper.
 
-    .venv/bin/python bench/follower.py            # the README table
+    .venv/bin/python bench/follower.py            # the table in bench/README.md
     .venv/bin/python bench/follower.py --profile  # plus a cProfile of exact at 32 and 256 joints
 
 Each configuration runs a control loop's worth of updates with the target changing every

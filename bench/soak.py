@@ -21,7 +21,7 @@ Reported:
 
     .venv/bin/python bench/soak.py [--seconds 3600] [--rate 500] [--watchdog 5] [--json]
 
-Prints a markdown table (the README's reliability figures come from here).
+Prints a markdown table (bench/README.md, "Soak", comes from here).
 """
 from __future__ import annotations
 

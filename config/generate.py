@@ -50,7 +50,7 @@ class ScannedServo:
 
 
 def goal_write_bytes(protocol: str, servos: int) -> int:
-    """Bytes of one goal-position sync write (peers.md: 14 + 5N on P2.0, 8 + 3N otherwise)."""
+    """Bytes of one goal sync write: 14 + 5N on P2.0, else 8 + 3N (docs/design/wire-protocols.md, section 6)."""
     return 14 + 5 * servos if protocol == "dynamixel2" else 8 + 3 * servos
 
 

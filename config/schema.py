@@ -28,7 +28,7 @@ TARGET_MODES: tuple[str, ...] = ("extrapolate", "interpolate")
 LOG_LEVELS: tuple[str, ...] = ("debug", "info", "warning", "error")
 BUS_WORKERS: tuple[str, ...] = ("auto", "process", "thread")
 # From this loop rate up, "auto" bus workers run as processes: below it a worker thread's
-# share of the interpreter lock costs the loop little (bench/loop.py, README "Benchmarks").
+# share of the interpreter lock costs the loop little (bench/README.md, "Control loop").
 PROCESS_WORKER_HZ = 400.0
 INPUT_SERVICES: tuple[str, ...] = ("auto", "loop", "thread")
 # From this loop rate up, "auto" socket inputs are served by the control loop thread between
@@ -88,7 +88,7 @@ class BusConfig:
     feedback_hz: float = 50.0
     # "process": the bus's worker runs in a forked process of its own (no interpreter lock
     # shared with the control loop, about 12 MB more memory); "thread": in the daemon's process; "auto":
-    # a process from PROCESS_WORKER_HZ up (see daemon/bus_process.py, README).
+    # a process from PROCESS_WORKER_HZ up (daemon/bus_process.py, docs/design/threads-and-processes.md).
     worker: str = "auto"
 
 

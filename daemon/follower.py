@@ -2,8 +2,8 @@
 
     k2 y'' + k1 y' + y = x + k3 x'      H(s) = (r zeta w s + w^2) / (s^2 + 2 zeta w s + w^2)
 
-f (Hz) sets the speed, zeta the damping, r the initial response (see second-order.md and the
-README). One SecondOrderFollower serves a whole robot: all state is numpy arrays over joints.
+f (Hz) sets the speed, zeta the damping, r the initial response (see docs/design/follower.md).
+One SecondOrderFollower serves a whole robot: all state is numpy arrays over joints.
 
 Every integrator reduces to the same per-step linear map on u = (y - x_prev, yd, dx, v, q):
 

@@ -185,7 +185,7 @@ class ControlLoop:
         )
         if config.daemon.integrator not in SecondOrderFollower.JITTER_SAFE:
             # The loop measures T every tick, so T always jitters; these schemes are only
-            # stable at a fixed T (README, "The follower").
+            # stable at a fixed T (docs/design/follower.md, "Stability facts").
             log.warning("integrator %r is not bounded when the tick period jitters; "
                         "use one of %s on a robot", config.daemon.integrator,
                         ", ".join(SecondOrderFollower.JITTER_SAFE))

@@ -72,7 +72,7 @@ class Daemon:
         self._stop_reason = ""
         self._register_commands()
         self.tuning = TuningService(self)
-        # systemd notification, watchdog, safety policy, reloads (issue 5): called at start,
+        # systemd notification, watchdog, safety policy, reloads (docs/guides/service.md): called at start,
         # on signals, around the stop and for status
         self.service = ServiceLayer(self)
 

@@ -4,7 +4,7 @@ Every input transport (UDP, TCP, Unix, OSC, serial) turns bytes into a `TargetMe
 the same `TargetSchema` rules, and puts it into one `TargetInbox`. The control loop calls
 `TargetInbox.drain()` once per tick.
 
-Rules (also in README, "Target inputs"):
+Rules (also in docs/guides/inputs.md, "The message"):
 
 * A message is applied atomically: if any field is bad the whole message is rejected and
   nothing from it reaches the inbox.

@@ -1,6 +1,6 @@
 """Dynamixel Protocol 2.0 bus (X series: XL430-W250, XM430-W350/-W210, XL330-M288; MX-28 2.0).
 
-Which SDK piece is used where, and why (dynamixel-sdk 4.1.0, protocols.md section 5):
+Which SDK piece is used where, and why (dynamixel-sdk 4.1.0, docs/design/wire-protocols.md, section 5):
 
 * Ping and Reboot go through ``Protocol2PacketHandler.txPacket``/``rxPacket`` on
   :class:`~servoflow.drivers.sdkport.SdkPort` (not ``txRxPacket``, which takes any reply

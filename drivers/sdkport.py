@@ -4,7 +4,7 @@ The SDK packet handlers (``dynamixel_sdk.Protocol1PacketHandler``/``Protocol2Pac
 ``scservo_sdk.protocol_packet_handler``) only call ``port.clearPort/writePort/readPort``,
 ``setPacketTimeout(Millis)``, ``isPacketTimeout``, ``getBaudRate`` and the ``is_using`` flag.
 Handing them this adapter instead of their own ``PortHandler`` fixes, for every SDK path we
-use, four defects of the SDK port handlers (protocols.md section 5):
+use, four defects of the SDK port handlers (docs/design/wire-protocols.md, section 5):
 
 * ``readPort`` blocks (in ``select``) until the requested bytes are in or the packet deadline
   passed, instead of returning immediately from a ``timeout=0`` port: the SDK rx loops then

@@ -7,7 +7,7 @@ override factory defaults and carry the physical facts the motion model needs. T
 Protocol 2.0 sets are our own copy of the ROBOTIS e-manual tables; ``tests/test_tables.py``
 checks them against the ``dynamixel_easy_sdk`` ``control_table/*.model`` files so the two
 cannot drift apart silently, while we add what those files lack (access, EEPROM, sign,
-defaults) and avoid their quirks (protocols.md section 3).
+defaults) and avoid their quirks (docs/design/wire-protocols.md, section 3).
 
 Value helpers turn user integers into the register's raw unsigned form and bytes:
 two's complement for Dynamixel ``signed`` registers, sign-magnitude for Feetech (and

@@ -1,6 +1,6 @@
 """Dynamixel Protocol 2.0 wire codec: CRC-16, byte stuffing, packet encode/decode.
 
-Pure functions over bytes (protocols.md section 1). Unlike dynamixel-sdk 4.1.0 this codec
+Pure functions over bytes (docs/design/wire-protocols.md, section 1). Unlike dynamixel-sdk 4.1.0 this codec
 really stuffs what it sends (LEN and CRC computed after stuffing) and unstuffs losslessly.
 Fast Sync/Bulk Read replies are not stuffed and carry a running CRC per device; see
 :func:`encode_fast_status` and :func:`split_fast_status`.

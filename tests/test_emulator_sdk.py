@@ -174,7 +174,7 @@ def test_p2_reboot_and_factory_reset(p2) -> None:
 
 
 def test_p2_sdk_stuffing_defect_is_visible_and_real_stuffing_works(p2) -> None:
-    """dynamixel_sdk 4.1.0 sends FF FF FD unstuffed (protocols.md section 5): a real servo
+    """dynamixel_sdk 4.1.0 sends FF FF FD unstuffed (docs/design/wire-protocols.md, section 5): a real servo
     takes it for a new header and loses the packet, and so does the emulator. The same
     write correctly stuffed (our codec) lands, and the stuffed reply reads back."""
     bus, port, ph = p2
@@ -230,7 +230,7 @@ def test_p1_ax12a_and_mx28(clock: FakeClock) -> None:
 @contextlib.contextmanager
 def scs_session(bus: EmulatedBus, byte_order: int) -> Iterator[tuple[scs.PortHandler, scs.protocol_packet_handler]]:
     """An scservo_sdk port and handler; restores the SDK's process-global byte order
-    (protocols.md section 5) afterwards so no test leaks it into another."""
+    (docs/design/wire-protocols.md, section 5) afterwards so no test leaks it into another."""
     before = scs_def.SCS_GETEND()
     port = patient(scs.PortHandler(bus.port))
     assert port.openPort()

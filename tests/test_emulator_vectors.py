@@ -1,6 +1,6 @@
 """The emulator reproduces the documented packets byte for byte, straight over the pty.
 
-Protocol 2.0 and 1.0 vectors are the ROBOTIS e-manual examples (protocols.md sections 1-2,
+Protocol 2.0 and 1.0 vectors are the ROBOTIS e-manual examples (docs/design/wire-protocols.md, sections 1-2,
 with its two corrections); the Feetech ones are what scservo_sdk emits (section 4). Each
 bus is set up like the example: XM430-W210, firmware 38, ID 1 at position 166, ID 2 at 2079.
 """
@@ -164,7 +164,7 @@ def test_p2_alert_bit_and_stuffed_status(p2_bus: EmulatedBus, p2: Wire) -> None:
     p2_bus.servo(1).set_hardware_error(["overload"])
     assert p2.exchange(read_id1, 15) == h("FF FF FD 00 01 08 00 55 80 A6 00 00 00 8F 7C")
     p2_bus.servo(1).clear_hardware_error()
-    # Data bytes FF FF FD 00 must go out stuffed (protocols.md's computed vector).
+    # Data bytes FF FF FD 00 must go out stuffed (docs/design/wire-protocols.md, section 1, stuffing example).
     p2_bus.servo(1).pin("present_position", int.from_bytes(h("FF FF FD 00"), "little", signed=True))
     expected = h("FF FF FD 00 01 09 00 55 00 FF FF FD FD 00 D8 9C")
     assert p2.exchange(read_id1, len(expected)) == expected

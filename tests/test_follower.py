@@ -343,7 +343,7 @@ def test_implicit_damping_diverges_where_the_reference_says_and_offered_schemes_
                 assert rho.max() < 1.0, (name, zeta)
             else:
                 assert rho.max() <= 1.0 + 1e-9, (name, zeta)
-    # the figures quoted in second-order.md
+    # the figures quoted in docs/design/follower.md, "Stability facts"
     assert spectral_radius(implicit_damping_matrix(1.0, 1.0, 10.0 / w)) == pytest.approx(3.7, abs=0.05)
     assert spectral_radius(implicit_damping_matrix(10.0, 0.5, 0.1)) == pytest.approx(4.25, abs=0.05)
 
@@ -370,7 +370,7 @@ def test_critical_timestep_is_where_the_unclamped_scheme_turns_unstable() -> Non
 def test_explicit_position_schemes_pump_energy_under_jitter_at_zero_damping(integrator: str) -> None:
     """A documented fact, not a wish: with zeta = 0 these schemes have |eigenvalue| = 1 for
     every T, but the invariant they conserve depends on T, so a jittering T pumps energy in.
-    exact conserves the true energy and backward-euler only removes it (README)."""
+    exact conserves the true energy and backward-euler only removes it (docs/design/follower.md)."""
     rng = np.random.default_rng(0)
     f = 3.0
     w = 2 * math.pi * f
@@ -467,7 +467,7 @@ def test_step_metrics_closed_forms_and_zeta_zero() -> None:
 # ---------------------------------------------------------------- batched step vs scalar references
 #
 # update() evaluates every scheme as one batched product with precomputed gains. These tests
-# recompute single steps from the formulas of second-order.md, one joint at a time, in
+# recompute single steps from the formulas of docs/design/follower.md, one joint at a time, in
 # extended precision (exact) or plain scalar arithmetic (the others), for a follower that
 # mixes every regime, with a new T every step, with and without xd.
 
@@ -498,7 +498,7 @@ def exact_step_ld(f: float, zeta: float, r: float, T: float, ey: float, yd: floa
 
 def scalar_step(name: str, f: float, zeta: float, r: float, T: float, y: float, yd: float, x: float,
                 v: float) -> tuple[float, float]:
-    """One step of the semi-implicit family / backward Euler, as second-order.md writes them."""
+    """One step of the semi-implicit family / backward Euler, as docs/design/follower.md writes them."""
     w = 2 * math.pi * f
     k1, k2, k3 = 2 * zeta / w, 1 / w**2, r * zeta / w
     if name == "backward-euler":

@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 
 from servoflow.daemon.follower import SecondOrderFollower
 
-# the product's own claim (README, preview warning) is what these tests hold it to
+# the claim of docs/design/follower.md, "Stability facts" (and preview's warning) is what these tests hold it to
 JITTER_SAFE = SecondOrderFollower.JITTER_SAFE
 FIXED_T_ONLY = tuple(name for name in SecondOrderFollower.INTEGRATORS if name not in JITTER_SAFE)
 HOLD_CAP = 1000

@@ -1,4 +1,4 @@
-"""Each vendor-SDK defect our drivers work around (protocols.md section 5), proven on the
+"""Each vendor-SDK defect our drivers work around (docs/design/wire-protocols.md, section 5), proven on the
 byte-level emulator. Where cheap, the test first shows the defect with the bare SDK, then
 that our driver does not have it."""
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Byte-exact tests of servoflow.drivers.wire against the e-manual / SDK vectors
-(protocols.md sections 1, 2 and 4), round trips, stuffing and stream resync."""
+(docs/design/wire-protocols.md, sections 1, 2 and 4), round trips, stuffing and stream resync."""
 
 from __future__ import annotations
 

@@ -284,7 +284,7 @@ _P1_BITS = {
     Outcome.RESULT_FAIL: 1 << 6,
 }
 _P1_CHECKSUM_BIT = 1 << 4
-# Bulk Read exists on MX and X firmware only, not on AX (protocols.md section 2).
+# Bulk Read exists on MX and X firmware only, not on AX (docs/design/wire-protocols.md, section 2).
 _P1_NO_BULK_READ = frozenset({"AX-12A"})
 
 
@@ -383,7 +383,7 @@ class FeetechFirmware(_FF1Firmware):
     """STS/SMS and SCS. Status Return Level 0 answers Ping and Read only, 1 everything.
 
     ``sync_read``: whether the servos answer Sync Read (0x82) and broadcast Ping. STS do;
-    SCS firmware is treated as lacking both, as LeRobot does (protocols.md section 4).
+    SCS firmware is treated as lacking both, as LeRobot does (docs/design/wire-protocols.md, section 4).
     """
 
     srl_read = 0

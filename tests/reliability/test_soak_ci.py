@@ -1,7 +1,7 @@
 """The CI version of bench/soak.py: the whole daemon on the emulator at 500 Hz for
 ``SERVOFLOW_SOAK_SECONDS`` (default 40 s): no watchdog miss, no memory growth, nothing lost.
 
-The hour-long run is `bench/soak.py`; its figures are in README. Assertions here are about
+The hour-long run is `bench/soak.py`; its figures are in bench/README.md. Assertions here are about
 behaviour (the watchdog would never have fired, RSS stays flat, every datagram is counted),
 not tight wall-clock speed: CI cores are shared.
 """
