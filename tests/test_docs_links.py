@@ -83,7 +83,7 @@ def anchors(page: Path) -> set[str]:
 
 
 def broken_links(page: Path) -> list[str]:
-    problems = []
+    problems: list[str] = []
     text = prose(page.read_text(encoding="utf-8"))
     for m in LINK.finditer(text):
         target = m.group(1) or m.group(2)
@@ -134,7 +134,7 @@ def test_code_references_to_docs_resolve() -> None:
 
 
 def test_code_cites_no_notes_outside_the_repository() -> None:
-    problems = []
+    problems: list[str] = []
     for where, line in code_lines():
         for name in OUTSIDE_NOTES:
             if re.search(rf"(?<![\w/-]){re.escape(name)}", line):
