@@ -45,6 +45,7 @@ QUATERNION_METHODS: tuple[str, ...] = ("geodesic", "linear")
 DEFAULT_CONTROL_SOCKET = "/run/servoflow/control.sock"
 DEFAULT_RATE_LIMITS = (1.0, 2000.0)  # rate_hz range we accept; beyond 2 kHz no bus keeps up
 DEFAULT_MAX_MESSAGE_BYTES = 4096
+DEFAULT_IDLE_TIMEOUT = 60.0  # seconds a tcp/unix client may send nothing before it is dropped
 DEFAULT_SERIAL_INPUT_BAUD = 115_200
 DEFAULT_OSC_PREFIX = "/servoflow"
 
@@ -171,6 +172,7 @@ class InputConfig:
     allow_remote: bool = False  # a non-loopback network bind must say so explicitly
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
     max_connections: int = 8  # tcp and unix
+    idle_timeout: float = DEFAULT_IDLE_TIMEOUT  # tcp and unix: drop a client silent this long (s)
     max_rate_hz: float = 1000.0  # messages per second per source; excess is dropped, counted
     baudrate: int | None = None  # serial only (default 115200)
     prefix: str | None = None  # osc only: address prefix (default "/servoflow")

@@ -14,7 +14,17 @@ its own thread with a selector; it never touches control-loop state directly: ha
 that change anything submit their change to the loop, which applies it between ticks.
 
 The socket file is created with mode 0660 (owner and group only), replacing a stale file
-left by a crashed daemon but refusing to steal the socket of a daemon that still answers.
+left by a crashed daemon but refusing to steal the socket of a daemon that still answers;
+at stop it is removed only if it is still the file this server created.
+
+Clients are local but not trusted to behave: whatever one sends, it gets one reply per
+line and costs only its own connection.
+* a request is at most ``MAX_REQUEST_BYTES``, nested at most ``jsondepth.MAX_DEPTH``
+  levels (checked before decoding); any failure while serving it becomes an error reply;
+* at most ``_RECV_BYTES`` are read from a client per turn, and nothing more until the
+  requests read are served, ``_REQUESTS_PER_TURN`` per turn, round robin;
+* a client whose unread replies would exceed ``max_unread_bytes`` (one reply of any size
+  may wait alone) is dropped.
 """
 from __future__ import annotations
 
@@ -27,15 +37,27 @@ import selectors
 import socket
 import stat
 import threading
+import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
+
+from . import socketfile
+from .inputs.common import LineFramer
+from .inputs.ratelimit import RateLimitedLog
+from .jsondepth import check_depth
 
 log = logging.getLogger(__name__)
 
 MAX_REQUEST_BYTES = 64 * 1024
 MAX_CLIENTS = 16
+# Replies a client has not read yet, beyond the kernel's socket buffer. A trace reply can
+# be a few MB on its own; one reply may wait alone whatever its size.
+MAX_UNREAD_REPLY_BYTES = 256 * 1024
 SOCKET_MODE = 0o660
+_RECV_BYTES = 4096
+_REQUESTS_PER_TURN = 8
 
 Handler = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 
@@ -49,11 +71,12 @@ class SocketInUse(OSError):
 
 
 class _Client:
-    __slots__ = ("sock", "buf", "out")
+    __slots__ = ("sock", "framer", "pending", "out")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
-        self.buf = bytearray()
+        self.framer = LineFramer(MAX_REQUEST_BYTES)
+        self.pending: deque[bytes | object] = deque()  # request lines read, not served yet
         self.out = bytearray()
 
 
@@ -81,16 +104,22 @@ def _prepare_path(path: Path) -> None:
 class ControlServer:
     """Serves JSON-line requests on a Unix socket in a background thread."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *,
+                 max_unread_bytes: int = MAX_UNREAD_REPLY_BYTES) -> None:
         self.path = Path(path)
+        self.max_unread_bytes = max_unread_bytes
         self._handlers: dict[str, Handler] = {}
         self._sel: selectors.BaseSelector | None = None
         self._listener: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._wake_r, self._wake_w = -1, -1
+        self._identity: socketfile.FileIdentity | None = None
+        self._busy: set[_Client] = set()  # clients with requests read but not yet served
+        self._log = RateLimitedLog(log, time.monotonic)
         self.requests = 0
         self.errors = 0
+        self.clients_dropped = 0  # unread replies over the cap, or a failure serving them
         self.register("commands", lambda req: {"commands": sorted(self._handlers)})
 
     # -- handlers -------------------------------------------------------------------
@@ -122,15 +151,28 @@ class ControlServer:
         return reply
 
     def handle_line(self, line: bytes) -> bytes:
+        """One reply line for one request line, whatever the line holds."""
         try:
-            request = json.loads(line)
-        except (ValueError, UnicodeDecodeError) as exc:
-            self.requests += 1
+            request = _decode(line)
+        except ValueError as exc:  # invalid UTF-8 or JSON, too deep
+            return self._refuse(f"request is not valid JSON: {exc}")
+        except Exception as exc:  # the decoder failing some other way is still one reply
+            log.exception("decoding a control request failed")
+            return self._refuse(f"request could not be decoded ({type(exc).__name__})")
+        reply = self.handle(request)
+        try:
+            return json.dumps(reply, allow_nan=False, default=_json_default).encode() + b"\n"
+        except Exception as exc:  # e.g. NaN in a status value: say so instead of dying
             self.errors += 1
-            reply: dict[str, Any] = {"ok": False, "error": f"request is not valid JSON: {exc}"}
-        else:
-            reply = self.handle(request)
-        return json.dumps(reply, allow_nan=False, default=_json_default).encode() + b"\n"
+            cmd = request.get("cmd") if isinstance(request, dict) else None
+            log.exception("control command %r: reply is not JSON", cmd)
+            return _error_line(f"{cmd}: internal error: the reply cannot be sent as JSON "
+                               f"({type(exc).__name__}: {exc})")
+
+    def _refuse(self, error: str) -> bytes:
+        self.requests += 1
+        self.errors += 1
+        return _error_line(error)
 
     # -- lifecycle --------------------------------------------------------------------
     def start(self) -> None:
@@ -144,13 +186,14 @@ class ControlServer:
         listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             listener.bind(str(self.path))
+            self._identity = socketfile.identity(self.path)
             os.chmod(self.path, SOCKET_MODE)
             listener.listen(MAX_CLIENTS)
             listener.setblocking(False)
         except OSError as exc:
             listener.close()
-            with contextlib.suppress(FileNotFoundError):
-                self.path.unlink()
+            socketfile.remove_if_ours(self.path, self._identity)
+            self._identity = None
             if isinstance(exc, PermissionError):
                 raise PermissionError(exc.errno, f"cannot create the control socket {self.path}: "
                                       f"{exc.strerror}") from None
@@ -179,10 +222,12 @@ class ControlServer:
             if isinstance(key.fileobj, socket.socket):
                 key.fileobj.close()
         self._sel.close()
+        self._busy.clear()
         os.close(self._wake_r)
         os.close(self._wake_w)
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+        # A successor may have bound this path after our file was removed: leave its file.
+        socketfile.remove_if_ours(self.path, self._identity)
+        self._identity = None
 
     def __enter__(self) -> ControlServer:
         self.start()
@@ -196,14 +241,18 @@ class ControlServer:
         assert self._sel is not None and self._listener is not None
         sel = self._sel
         while not self._stop.is_set():
-            for key, events in sel.select(timeout=1.0):
+            served: set[_Client] = set()
+            for key, events in sel.select(timeout=0.0 if self._busy else 1.0):
                 if key.data == "wake":
                     with contextlib.suppress(OSError):
                         os.read(self._wake_r, 64)
                 elif key.data is None:
                     self._accept()
                 else:
-                    self._service(key.data, events)
+                    self._turn(key.data, events)
+                    served.add(key.data)
+            for client in list(self._busy - served):  # requests waiting, no socket event
+                self._turn(client, 0)
 
     def _accept(self) -> None:
         assert self._sel is not None and self._listener is not None
@@ -219,18 +268,33 @@ class ControlServer:
         sock.setblocking(False)
         self._sel.register(sock, selectors.EVENT_READ, _Client(sock))
 
-    def _drop(self, client: _Client) -> None:
+    def _drop(self, client: _Client, reason: str | None = None) -> None:
         assert self._sel is not None
+        self._busy.discard(client)
+        if reason is not None:  # counted before the close a client (or test) may be waiting on
+            self.clients_dropped += 1
+            self._log.log(logging.WARNING, "dropped", "control socket: dropped a client: %s",
+                          reason)
         with contextlib.suppress(KeyError, ValueError):
             self._sel.unregister(client.sock)
         client.sock.close()
 
+    def _turn(self, client: _Client, events: int) -> None:
+        """One client's turn; nothing it sends can end the serving thread."""
+        try:
+            self._service(client, events)
+        except Exception:
+            self.errors += 1
+            log.exception("control socket: serving a client failed")
+            self._drop(client, "serving it failed (logged)")
+
     def _service(self, client: _Client, events: int) -> None:
-        assert self._sel is not None
-        if events & selectors.EVENT_READ:
+        if events & selectors.EVENT_WRITE and not self._flush(client):
+            return
+        if events & selectors.EVENT_READ and not client.pending:
             try:
-                data = client.sock.recv(65536)
-            except BlockingIOError:
+                data = client.sock.recv(_RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
                 data = None
             except OSError:
                 self._drop(client)
@@ -239,30 +303,51 @@ class ControlServer:
                 self._drop(client)
                 return
             if data:
-                client.buf += data
-                while (nl := client.buf.find(b"\n")) >= 0:
-                    line = bytes(client.buf[:nl])
-                    del client.buf[: nl + 1]
-                    if line.strip():
-                        client.out += self.handle_line(line)
-                if len(client.buf) > MAX_REQUEST_BYTES:
-                    client.out += (
-                        b'{"ok": false, "error": "request longer than %d bytes"}\n' % MAX_REQUEST_BYTES
-                    )
-                    self.errors += 1
-                    client.buf.clear()
+                client.pending.extend(client.framer.feed(data))
+        for _ in range(min(len(client.pending), _REQUESTS_PER_TURN)):
+            line = client.pending.popleft()
+            if line is LineFramer.OVERSIZED:
+                reply = self._refuse(f"request longer than {MAX_REQUEST_BYTES} bytes")
+            else:
+                assert isinstance(line, bytes)
+                reply = self.handle_line(line)
+            if client.out and len(client.out) + len(reply) > self.max_unread_bytes:
+                self._drop(client, f"not reading its replies (more than {self.max_unread_bytes} "
+                                   "bytes waiting)")
+                return
+            client.out += reply
+        if client.pending:
+            self._busy.add(client)
+        else:
+            self._busy.discard(client)
+        self._flush(client)
+
+    def _flush(self, client: _Client) -> bool:
+        """Send what the socket takes now; watch for writability if more waits. False if dropped."""
+        assert self._sel is not None
         if client.out:
             try:
                 sent = client.sock.send(client.out)
-                del client.out[:sent]
-            except BlockingIOError:
-                pass
+            except (BlockingIOError, InterruptedError):
+                sent = 0
             except OSError:
                 self._drop(client)
-                return
+                return False
+            del client.out[:sent]
         want = selectors.EVENT_READ | (selectors.EVENT_WRITE if client.out else 0)
         with contextlib.suppress(KeyError, ValueError):
             self._sel.modify(client.sock, want, client)
+        return True
+
+
+def _decode(line: bytes) -> object:
+    text = line.decode("utf-8")  # JSON on the wire is UTF-8; the depth check relies on it
+    check_depth(line)
+    return json.loads(text)
+
+
+def _error_line(error: str) -> bytes:
+    return json.dumps({"ok": False, "error": error}).encode() + b"\n"
 
 
 def _json_default(value: object) -> object:

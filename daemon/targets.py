@@ -12,6 +12,7 @@ Rules (also in README, "Target inputs"):
   control loop clamps them. Targets more than one full turn (360 deg / 2 pi rad) outside the
   limits are rejected as out of range: such a value is a unit or encoding mistake, not a
   position. Velocities are bounded by `MAX_SPEED_TURNS_PER_S`.
+* Documents nest at most `jsondepth.MAX_DEPTH` levels (checked before decoding).
 * Numbers must be finite JSON numbers; booleans are not numbers; JSON's non-standard NaN and
   Infinity literals are rejected.
 * Orientation groups take `{"quat": [w, x, y, z]}`; the quaternion is normalised, a zero or
@@ -29,6 +30,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from servoflow.config.schema import DEFAULT_MAX_MESSAGE_BYTES
+
+from .jsondepth import TooDeep, check_depth
 
 MAX_SPEED_TURNS_PER_S = 50.0  # 18000 deg/s: far above any hobby servo, below any plausible typo
 _ABS_BOUND = 1e6
@@ -51,6 +54,7 @@ class ErrorCode:
     QUATERNION = "quaternion"
     CONFLICT = "conflict"
     RATE = "rate"
+    INTERNAL = "internal"  # the decoder failed unexpectedly (a bug, logged as an error)
 
 
 class InputError(ValueError):
@@ -329,18 +333,21 @@ def parse_json_message(
     if len(data) > max_bytes:
         raise InputError("message", f"too large ({len(data)} bytes; at most {max_bytes})",
                          ErrorCode.SIZE)
+    data = bytes(data)
     try:
-        text = bytes(data).decode("utf-8")
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise InputError("message", f"not valid UTF-8 (byte 0x{data[exc.start]:02x} at offset "
                                     f"{exc.start})", ErrorCode.ENCODING) from None
+    try:
+        check_depth(data)  # before the decoder, whose recursion would otherwise be the limit
+    except TooDeep as exc:
+        raise InputError("message", f"invalid JSON: {exc}", ErrorCode.SYNTAX) from None
     try:
         doc = _DECODER.decode(text)
     except json.JSONDecodeError as exc:
         raise InputError("message", f"invalid JSON: {exc.msg} at offset {exc.pos}",
                          ErrorCode.SYNTAX) from None
-    except RecursionError:
-        raise InputError("message", "invalid JSON: nested too deeply", ErrorCode.SYNTAX) from None
     except ValueError as exc:  # e.g. int digit limits; InputError (duplicates) passes through
         if isinstance(exc, InputError):
             raise

@@ -5,6 +5,7 @@ import json
 import os
 import socket
 import stat
+import time
 from pathlib import Path
 
 import pytest
@@ -88,6 +89,116 @@ def test_oversized_request_rejected_and_connection_survives(server: ControlServe
         assert first["ok"] is False and "longer than" in first["error"]
         sock.sendall(b'\n{"cmd": "status"}\n')
         assert _lines(sock, 1)[0]["ok"] is True
+
+
+def _connect(server: ControlServer, timeout: float = 5.0) -> socket.socket:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.settimeout(timeout)
+    sock.connect(str(server.path))
+    return sock
+
+
+def _wait_for(pred, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.005)
+
+
+@pytest.mark.parametrize("line", [
+    b"[" * 50000,                                        # arrays, under the request cap
+    b'{"cmd": "status", "x": ' + b'{"a": ' * 10000,     # objects inside a real request
+    b'{"cmd": "status", "x": "' + b"[" * 60 + b'", "y": ' + b"[" * 33 + b"]" * 33 + b"}",
+], ids=["arrays", "objects", "after-a-string"])
+def test_deeply_nested_request_is_an_error_reply_and_the_server_lives(
+        server: ControlServer, line: bytes) -> None:
+    with _connect(server) as sock:
+        sock.sendall(line + b'\n{"cmd": "status"}\n')
+        deep, status = _lines(sock, 2)
+    assert deep["ok"] is False and "nested too deeply" in deep["error"]
+    assert status["ok"] is True
+    assert server._thread is not None and server._thread.is_alive()
+    assert request(server.path, {"cmd": "status"})["ok"] is True
+
+
+def test_a_reply_that_is_not_json_becomes_an_error_reply(server: ControlServer) -> None:
+    server.register("nan", lambda req: {"value": float("nan")})
+    server.register("odd", lambda req: {"value": object()})
+    with _connect(server) as sock:
+        sock.sendall(b'{"cmd": "nan"}\n{"cmd": "odd"}\n{"cmd": "status"}\n')
+        nan, odd, status = _lines(sock, 3)
+    assert nan["ok"] is False and nan["error"].startswith("nan: internal error")
+    assert odd["ok"] is False and odd["error"].startswith("odd: internal error")
+    assert status["ok"] is True
+
+
+def test_a_failure_outside_any_handler_drops_only_that_client(
+        server: ControlServer, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The last guard: whatever goes wrong serving one client, the thread keeps serving."""
+    original = server.handle_line
+
+    def broken(line: bytes) -> bytes:
+        if b"poison" in line:
+            raise RecursionError("stand-in for any failure in the serving code")
+        return original(line)
+
+    monkeypatch.setattr(server, "handle_line", broken)
+    with _connect(server) as sock:
+        sock.sendall(b'{"cmd": "poison"}\n')
+        assert sock.recv(100) == b""                        # dropped, no reply possible
+    assert server.clients_dropped == 1
+    assert request(server.path, {"cmd": "status"})["ok"] is True
+
+
+def test_a_client_not_reading_its_replies_is_dropped(tmp_path: Path) -> None:
+    srv = ControlServer(tmp_path / "c.sock", max_unread_bytes=32 * 1024)
+    srv.register("big", lambda req: {"data": "x" * 1000})
+    srv.register("huge", lambda req: {"data": "y" * 200_000})
+    with srv:
+        with _connect(srv) as alone:  # one reply larger than the cap still goes out whole
+            alone.sendall(b'{"cmd": "huge"}\n')
+            assert len(_lines(alone, 1)[0]["data"]) == 200_000
+        n = 3000
+        with _connect(srv) as hog:
+            hog.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            hog.sendall(b'{"cmd": "big"}\n' * n)             # 45 kB: fits the kernel buffers
+            _wait_for(lambda: srv.clients_dropped or srv.requests >= n + 1)
+            assert srv.clients_dropped == 1
+        # it cost at most the cap plus what the kernel buffers took, not all n replies
+        assert srv.requests < n / 2
+        assert request(srv.path, {"cmd": "big"})["ok"] is True
+
+
+def test_one_client_pipelining_cannot_hold_up_another(tmp_path: Path) -> None:
+    srv = ControlServer(tmp_path / "c.sock")
+    srv.register("slow", lambda req: time.sleep(0.002) or {})
+    with srv, _connect(srv) as busy:
+        n = 500                                   # a second of requests in one write
+        busy.sendall(b'{"cmd": "slow"}\n' * n)
+        _wait_for(lambda: srv.requests > 0)
+        assert request(srv.path, {"cmd": "commands"})["ok"] is True
+        # answered in its turn, long before the pipelined client's queue was worked off
+        assert srv.requests < n / 2
+        assert len(_lines(busy, n)) == n          # and that client still got every reply
+
+
+def test_stop_leaves_a_successors_socket(tmp_path: Path) -> None:
+    path = tmp_path / "c.sock"
+    first = ControlServer(path)
+    first.start()
+    try:
+        path.unlink()                      # first's file removed (an admin, a cleanup job)
+        second = ControlServer(path)
+        second.start()
+        try:
+            first.stop()                   # must not take second's file with it
+            assert path.exists()
+            assert request(path, {"cmd": "commands"})["ok"] is True
+        finally:
+            second.stop()
+        assert not path.exists()           # second removes the file it created
+    finally:
+        first.stop()
 
 
 def test_stale_socket_replaced_live_one_refused(tmp_path: Path) -> None:

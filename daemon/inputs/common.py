@@ -112,6 +112,13 @@ class Intake:
         except InputError as err:
             self.reject(err, source)
             return err, None
+        except Exception as exc:  # a decoder bug: refuse this message, keep the server alive
+            err = InputError("message", f"could not be decoded ({type(exc).__name__})",
+                             ErrorCode.INTERNAL)
+            self.log.log(logging.ERROR, "internal", "%s: decoder failed on a message from %s: "
+                         "%r", self.name, source, exc)
+            self.reject(err, source)
+            return err, None
         self.inbox.put(msg)
         self.counters.accepted += 1
         self.counters.clamped += len(msg.clamped)
@@ -146,6 +153,8 @@ class LineFramer:
 
     A longer line is reported once as oversized and then discarded up to its newline, so a
     client that overruns the cap loses that line only. Blank lines are skipped (keep-alives).
+    `completed` counts the newlines seen (a line's end, blank or not), so a caller can tell
+    whether the incomplete line it holds after a feed began in that feed.
     """
 
     OVERSIZED = object()  # yielded in place of a line that was too long
@@ -154,11 +163,18 @@ class LineFramer:
         self.max_bytes = max_bytes
         self._buf = bytearray()
         self._discarding = False
+        self.completed = 0
 
     @property
     def pending(self) -> int:
         """Bytes of an incomplete line held (0 while discarding)."""
         return len(self._buf)
+
+    @property
+    def in_line(self) -> bool:
+        """True while a line has begun and not ended: bytes held, or an oversized line being
+        discarded up to its newline (which holds no bytes but is just as unfinished)."""
+        return self._discarding or bool(self._buf)
 
     def feed(self, data: bytes) -> Iterator[bytes | object]:
         buf = self._buf
@@ -167,6 +183,7 @@ class LineFramer:
             end = data.find(b"\n", start)
             if end < 0:
                 break
+            self.completed += 1
             if self._discarding:
                 self._discarding = False
             elif len(buf) + end - start > self.max_bytes:

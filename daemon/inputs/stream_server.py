@@ -7,7 +7,10 @@ Every socket is non-blocking and served by the InputManager's selector thread, s
 that never reads, trickles a byte a second, or floods, costs only its own connection:
 * replies wait in a per-client buffer of at most `reply_buffer_bytes`; a client whose buffer
   overflows is dropped;
-* a client holding an incomplete line for longer than `partial_line_timeout` is dropped;
+* a client holding an incomplete line for longer than `partial_line_timeout` is dropped,
+  including one whose over-long line is being discarded up to its newline;
+* a client that sends nothing at all (not even a blank keep-alive line) for `idle_timeout`
+  (the input's config key) is dropped, so forgotten connections free their slots;
 * at most 4 KiB are read from a client per readiness event (round robin);
 * beyond `max_connections`, new clients get one error line and are closed.
 """
@@ -24,6 +27,7 @@ import struct
 from typing import Any
 
 from servoflow.config.schema import InputConfig
+from servoflow.daemon import socketfile
 from servoflow.daemon.targets import ErrorCode, InputError, TargetInbox, TargetSchema
 
 from .common import (
@@ -55,16 +59,18 @@ def _ok_reply(clamped: tuple[str, ...]) -> bytes:
 
 
 class _Client:
-    __slots__ = ("sock", "key", "source", "framer", "out", "partial_since", "events", "callback",
-                 "rate_reply")
+    __slots__ = ("sock", "key", "source", "framer", "out", "partial_since", "last_received",
+                 "events", "callback", "rate_reply")
 
-    def __init__(self, sock: socket.socket, key: object, source: str, max_bytes: int) -> None:
+    def __init__(self, sock: socket.socket, key: object, source: str, max_bytes: int,
+                 now: float) -> None:
         self.sock = sock
         self.key = key
         self.source = source
         self.framer = LineFramer(max_bytes)
         self.out = bytearray()
-        self.partial_since: float | None = None
+        self.partial_since: float | None = None  # when the incomplete line held now began
+        self.last_received = now  # connected, or last bytes received: the idle timer
         self.events = selectors.EVENT_READ
         self.callback: Any = None
         self.rate_reply = b""
@@ -93,13 +99,14 @@ class StreamInput(InputTransport):
         self.max_connections = spec.max_connections
         self.reply_buffer_bytes = reply_buffer_bytes
         self.partial_line_timeout = partial_line_timeout
+        self.idle_timeout = spec.idle_timeout
         self.send_buffer_bytes = send_buffer_bytes  # SO_SNDBUF per client (kernel-side bound)
         self.clock = clock
         self._listener: socket.socket | None = None
         self._selector: selectors.BaseSelector | None = None
         self._clients: dict[int, _Client] = {}
         self._serial = 0
-        self._unix_identity: tuple[int, int] | None = None  # (st_dev, st_ino) of our socket file
+        self._unix_identity: socketfile.FileIdentity | None = None  # the socket file we made
         self.address: Any = None
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -140,8 +147,7 @@ class StreamInput(InputTransport):
             sock.bind(path)
             # Nobody can connect before listen(), so tightening the mode here leaves no window.
             os.chmod(path, _UNIX_MODE)
-            st = os.stat(path)
-            self._unix_identity = (st.st_dev, st.st_ino)
+            self._unix_identity = socketfile.identity(path)
             sock.listen(self.max_connections + 8)
         except OSError as exc:
             sock.close()
@@ -179,14 +185,8 @@ class StreamInput(InputTransport):
                 self._selector.unregister(self._listener)
             self._listener.close()
             self._listener = None
-        if self.kind == "unix" and self._unix_identity is not None:
-            # Only unlink the file we created: a successor may already have replaced it.
-            try:
-                st = os.lstat(self.spec.bind)
-                if (st.st_dev, st.st_ino) == self._unix_identity:
-                    os.unlink(self.spec.bind)
-            except FileNotFoundError:
-                pass
+        if self.kind == "unix":
+            socketfile.remove_if_ours(self.spec.bind, self._unix_identity)
             self._unix_identity = None
 
     @property
@@ -230,7 +230,7 @@ class StreamInput(InputTransport):
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # replies: no Nagle
             if self.send_buffer_bytes:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.send_buffer_bytes)
-            client = _Client(sock, (self._serial,), source, self.max_bytes)
+            client = _Client(sock, (self._serial,), source, self.max_bytes, self.clock())
             self._clients[sock.fileno()] = client
             client.callback = lambda m, c=client: self._on_client(c, m)
             self._selector.register(sock, selectors.EVENT_READ, client.callback)
@@ -265,8 +265,12 @@ class StreamInput(InputTransport):
         if not data:
             self._drop(client, None)
             return
+        now = self.clock()
+        client.last_received = now
         intake = self.intake
-        for line in client.framer.feed(data):
+        framer = client.framer
+        lines_before = framer.completed
+        for line in framer.feed(data):
             err, msg = intake.submit_line(line, client.key, client.source, self.max_bytes)
             if err is None:
                 client.out += _ok_reply(msg.clamped if msg else ())
@@ -275,10 +279,10 @@ class StreamInput(InputTransport):
                 client.out += client.rate_reply
             else:
                 client.out += error_reply(err)
-        if not client.framer.pending:
+        if not framer.in_line:
             client.partial_since = None
-        elif client.partial_since is None:
-            client.partial_since = self.clock()
+        elif client.partial_since is None or framer.completed != lines_before:
+            client.partial_since = now  # the line held now began in this read
         if len(client.out) > self.reply_buffer_bytes:
             self._drop(client, f"not reading its replies ({len(client.out)} bytes waiting)")
             return
@@ -321,8 +325,12 @@ class StreamInput(InputTransport):
             self._logger.debug("%s: client %s disconnected", self.name, client.source)
 
     def sweep(self, now: float) -> None:
-        """Drop clients that have sat on an incomplete line for too long (slowloris)."""
+        """Drop clients that have sat on an incomplete line for too long (slowloris), or
+        sent nothing for too long (their connection slot is wanted)."""
         limit = self.partial_line_timeout
+        idle = self.idle_timeout
         for client in list(self._clients.values()):
             if client.partial_since is not None and now - client.partial_since > limit:
                 self._drop(client, f"incomplete line for more than {limit:g} s")
+            elif now - client.last_received > idle:
+                self._drop(client, f"sent nothing for more than {idle:g} s (idle_timeout)")
