@@ -127,6 +127,9 @@ def test_input_defaults_per_type() -> None:
     assert osc.prefix == "/servoflow"
     assert (serial.path, serial.baudrate) == ("/dev/ttyACM0", 115200)
     assert (tcp.name, tcp.host, tcp.port, tcp.max_connections) == ("scripts", "::1", 9121, 8)
+    assert tcp.idle_timeout == 60.0
+    doc["input"][3]["idle_timeout"] = 600
+    assert parse(doc).inputs[3].idle_timeout == 600.0
 
 
 def test_lookup_errors_name_the_alternatives() -> None:
@@ -491,6 +494,10 @@ INPUT_RULES = [
     ({"type": "udp", "bind": "127.0.0.1:1", "max_connections": 3}, "max_connections",
      "only applies to tcp and unix inputs, this one is udp"),
     ({"type": "tcp", "bind": "127.0.0.1:1", "max_connections": 0}, "max_connections", "must be between 1 and 1024"),
+    ({"type": "osc", "bind": "127.0.0.1:1", "idle_timeout": 5}, "idle_timeout",
+     "only applies to tcp and unix inputs, this one is osc"),
+    ({"type": "tcp", "bind": "127.0.0.1:1", "idle_timeout": 0}, "idle_timeout", "must be greater than 0"),
+    ({"type": "unix", "bind": "/tmp/t.sock", "idle_timeout": "1m"}, "idle_timeout", "must be a number"),
     ({"type": "tcp", "bind": "127.0.0.1:1", "baudrate": 9600}, "baudrate", "only applies to serial inputs"),
     ({"type": "udp", "bind": "127.0.0.1:1", "prefix": "/x"}, "prefix", "only applies to osc inputs"),
     ({"type": "osc", "bind": "127.0.0.1:1", "prefix": "robot/"}, "prefix", "must be an OSC address"),

@@ -32,7 +32,7 @@ from servoflow.daemon.inputs import (
     SourceLimiter,
     TokenBucket,
 )
-from servoflow.daemon.targets import ErrorCode, TargetInbox, TargetSchema
+from servoflow.daemon.targets import ErrorCode, TargetInbox, TargetSchema, parse_json_message
 
 HEAD = ("neck_yaw", "neck_pitch", "neck_roll")
 
@@ -408,6 +408,153 @@ def test_trickling_client_does_not_stall_others_and_times_out(
     finally:
         slow.close()
         good.close()
+
+
+# Who serves the sockets: InputManager.poll (its selector thread's pass) or serve_pass (the
+# control loop's pass). Timeouts are swept on both paths.
+SERVICE = ["thread", "loop"]
+
+
+@pytest.fixture
+def served(schema: TargetSchema, inbox: TargetInbox, clock: FakeClock,
+           request: pytest.FixtureRequest) -> Iterator[Callable[..., InputManager]]:
+    """Factory for a manager driven from the test: `poll` ("thread") or `serve_pass` ("loop"),
+    whichever `manager.pump` does; the fake clock drives the timeouts."""
+    managers: list[InputManager] = []
+
+    def make(*specs: InputConfig, service: str, **kw: Any) -> InputManager:
+        m = InputManager(specs, schema, inbox, clock, **kw)
+        if service == "loop":
+            m.start(thread=False)
+            m.poll = lambda timeout=0.0: (m.serve_pass(1.0),  # type: ignore[method-assign]
+                                          select.select([], [], [], 0.002))[0]
+        else:
+            m.open()
+        managers.append(m)
+        return m
+
+    yield make
+    for m in managers:
+        m.stop()
+
+
+def drain(manager: InputManager, name: str, client: LineClient) -> None:
+    """Serve until what `client` sent has been read by the input (blank lines get no reply)."""
+    port = client.sock.getsockname()[1]
+    server_side = next(c.sock for c in manager.input(name)._clients.values()
+                       if c.source.endswith(f":{port}"))
+    assert select.select([server_side], [], [], 3.0)[0], "nothing arrived"
+    pump(manager, lambda: not select.select([server_side], [], [], 0)[0])
+
+
+@pytest.mark.parametrize("service", SERVICE)
+def test_discarding_an_over_long_line_counts_as_holding_a_partial_line(
+        served: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
+    m = served(spec("tcp", "127.0.0.1:0", max_message_bytes=100), service=service)
+    tcp = m.input("tcp")
+    hog = LineClient.tcp(m)
+    try:
+        hog.sock.sendall(b"x" * 300)                         # over the cap, no newline: discarding
+        assert "line longer than 100 bytes" in hog.reply()["error"]
+        clock.t += 5.0
+        hog.sock.sendall(b"y" * 300)                         # more of the same line, still no end
+        pump(m, handled(m, "tcp", 1))
+        m.poll(0.01)
+        clock.t += 6.0                                       # 11 s into the line
+        m.poll(0.01)
+        assert hog.closed_by_server()
+        assert tcp.counters.clients_dropped == 1 and tcp.clients == 0
+    finally:
+        hog.close()
+
+
+@pytest.mark.parametrize("service", SERVICE)
+def test_the_partial_line_timer_starts_with_each_line(
+        served: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
+    """A client whose reads often end mid-line is not slow: only a line held too long is."""
+    m = served(spec("tcp", "127.0.0.1:0"), service=service)
+    c = LineClient.tcp(m)
+    try:
+        line = b'{"targets": {"elbow": 1}}'
+        c.sock.sendall(line[:10])
+        for _ in range(6):                                   # 36 s, never 10 s on one line
+            clock.t += 6.0
+            c.sock.sendall(line[10:] + b"\n" + line[:10])   # ends one line, starts the next
+            assert c.reply() == {"ok": True}
+        assert m.input("tcp").clients == 1
+        clock.t += 11.0                                      # now one line is held too long
+        m.poll(0.01)
+        assert c.closed_by_server()
+    finally:
+        c.close()
+
+
+@pytest.mark.parametrize("service", SERVICE)
+def test_idle_clients_are_dropped_and_keepalives_keep_a_client(
+        served: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
+    m = served(spec("tcp", "127.0.0.1:0", max_connections=2, idle_timeout=30.0), service=service)
+    tcp = m.input("tcp")
+    idle, kept = LineClient.tcp(m), LineClient.tcp(m)
+    try:
+        assert kept.request({"targets": {"elbow": 1}}) == {"ok": True}
+        assert tcp.clients == 2
+        late = LineClient.tcp(m)                             # every slot is held
+        assert late.reply()["error"] == "too many connections (at most 2)"
+        late.close()
+        for _ in range(9):                                   # 90 s of blank keep-alive lines
+            clock.t += 10.0
+            kept.sock.sendall(b"\n")
+            drain(m, "tcp", kept)
+        assert idle.closed_by_server()                       # silent since it connected
+        assert tcp.clients == 1 and tcp.counters.clients_dropped == 1
+        assert kept.request({"targets": {"elbow": 2}}) == {"ok": True}
+        teleop = LineClient.tcp(m)                           # the freed slot takes a client
+        assert teleop.request({"targets": {"elbow": 3}}) == {"ok": True}
+        teleop.close()
+    finally:
+        idle.close()
+        kept.close()
+
+
+@pytest.mark.parametrize("service", SERVICE)
+def test_a_decoder_failure_is_a_rejection_not_a_dead_server(
+        served: Callable[..., InputManager], service: str) -> None:
+    def decoder(data: bytes, schema: TargetSchema, received: float, source: str) -> Any:
+        if data.startswith(b"boom"):
+            raise RecursionError("stand-in for any unexpected decoder failure")
+        return parse_json_message(data, schema, received, source)
+
+    m = served(spec("tcp", "127.0.0.1:0"), service=service,
+               options={"tcp": {"decoder": decoder}})
+    c = LineClient.tcp(m)
+    try:
+        c.sock.sendall(b'boom\n{"targets": {"elbow": 4}}\n')
+        first, second = c.reply(), c.reply()
+    finally:
+        c.close()
+    assert first == {"ok": False, "error": "message: could not be decoded (RecursionError)"}
+    assert second == {"ok": True}
+    tcp = m.input("tcp")
+    assert tcp.counters.rejected_by == {ErrorCode.INTERNAL: 1} and m.handler_errors == 0
+
+
+def test_a_decoder_failure_does_not_end_the_serial_reader(schema: TargetSchema,
+                                                          inbox: TargetInbox) -> None:
+    def decoder(data: bytes, schema: TargetSchema, received: float, source: str) -> Any:
+        if data.startswith(b"boom"):
+            raise RecursionError("stand-in for any unexpected decoder failure")
+        return parse_json_message(data, schema, received, source)
+
+    port = serial.serial_for_url("loop://", timeout=0.05)
+    m = InputManager([spec("serial", "loop://")], schema, inbox,
+                     options={"serial": {"open_port": lambda url, **kw: port, "decoder": decoder}})
+    with m:
+        ser = m.input("serial")
+        wait_for(ser.port_open.is_set)
+        port.write(b'boom\n{"targets": {"elbow": 5}}\n')
+        wait_for(lambda: ser.counters.accepted + ser.counters.rejected >= 2)
+        assert ser._thread is not None and ser._thread.is_alive()
+    assert ser.counters.rejected_by == {ErrorCode.INTERNAL: 1} and ser.counters.accepted == 1
 
 
 def test_unix_socket_lifecycle(opened: Callable[..., InputManager], tmp_path: Path,

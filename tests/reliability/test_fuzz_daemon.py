@@ -2,9 +2,11 @@
 
 One daemon (MockBus, real clock, real sockets, threads as in production) takes hypothesis-
 generated garbage and near-valid messages on UDP, TCP, a Unix socket and OSC, plus random
-requests on the control socket. Afterwards: the daemon is still running, every message
-is accounted for (accepted + rejected == sent, per input), every control line got exactly
-one reply, and the loop kept ticking.
+requests on the control socket. The control socket also takes the inputs' bad-message
+corpus (tests/test_bad_input_corpus.py), lines nested far past the depth limit, and a client
+that sends requests and never reads the replies. Afterwards: the daemon is still running,
+every message is accounted for (accepted + rejected == sent, per input), every control line
+got exactly one reply, and the loop kept ticking.
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ from servoflow.daemon.runtime import Daemon
 from servoflow.drivers.mock import MockBus
 
 from service_rig import DaemonThread, config, joint
+from test_bad_input_corpus import JSON_CORPUS
 
 JOINTS = ("shoulder", "elbow", "wrist")
 
@@ -149,6 +152,52 @@ def test_control_socket_answers_every_line(live: Live, request: bytes) -> None:
     assert isinstance(reply, dict) and isinstance(reply.get("ok"), bool)
     if not reply["ok"]:
         assert isinstance(reply.get("error"), str) and reply["error"]
+
+
+# Under the control socket's 64 KiB request cap, far past the nesting limit.
+DEEP_REQUESTS = [
+    b"[" * 60000,
+    b'{"cmd": "status", "x": ' + b'{"a": ' * 10000,
+    b'{"cmd": "status", "x": ' + b"[" * 30000 + b"]" * 30000 + b"}",
+    b'{"cmd": "set", "joint": "shoulder", "f": ' + b"[{" * 20000,
+]
+
+
+def ask(live: Live, line: bytes) -> dict:
+    live.ctl.sendall(line + b"\n")
+    live.ctl_lines += 1
+    reply = json.loads(read_lines(live.ctl, 1)[0])
+    assert isinstance(reply, dict) and isinstance(reply.get("ok"), bool)
+    return reply
+
+
+def test_control_socket_refuses_the_input_corpus_and_deep_nesting(live: Live) -> None:
+    corpus = [data for _, data, _ in JSON_CORPUS if b"\n" not in data and data.strip(b" \t")]
+    for line in corpus + DEEP_REQUESTS:
+        reply = ask(live, line)
+        assert reply["ok"] is False and isinstance(reply["error"], str) and reply["error"], line[:60]
+    for line in DEEP_REQUESTS:
+        assert "nested too deeply" in ask(live, line)["error"]
+    assert ask(live, b'{"cmd": "status"}')["ok"] is True
+    assert live.daemon.control._thread is not None and live.daemon.control._thread.is_alive()
+
+
+def test_control_client_that_never_reads_is_dropped(live: Live) -> None:
+    control = live.daemon.control
+    dropped, served = getattr(control, "clients_dropped", 0), control.requests
+    n = 3000                                          # about 12 MB of status replies
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as hog:
+        hog.settimeout(10.0)
+        hog.connect(live.ctl_path)
+        hog.sendall(b'{"cmd": "status"}\n' * n)      # 54 kB: the kernel takes it all
+        deadline = time.monotonic() + 30.0
+        while getattr(control, "clients_dropped", 0) == dropped and control.requests - served < n:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert getattr(control, "clients_dropped", 0) == dropped + 1
+    # dropped after a bounded share of its requests, and the others are still served
+    assert control.requests - served < n / 4
+    assert ask(live, b'{"cmd": "status"}')["status"]["state"] == "running"
 
 
 def test_after_fuzzing_everything_is_accounted_for_and_running(live: Live) -> None:
