@@ -67,12 +67,20 @@ def spec(kind: str, bind: str, **kw: Any) -> InputConfig:
 
 @pytest.fixture
 def opened(schema: TargetSchema, inbox: TargetInbox, clock: FakeClock) -> Iterator[Callable[..., InputManager]]:
-    """Factory for an opened (not threaded) manager; closed at the end of the test."""
+    """Factory for a manager driven from the test thread, closed at the end of the test:
+    opened for `poll` (the pass its selector thread runs), or with ``service="loop"`` started
+    for `serve_pass` (the control loop's pass), which `poll` then runs. Timeouts are swept on
+    both paths, by the fake clock."""
     managers: list[InputManager] = []
 
-    def make(*specs: InputConfig, **kw: Any) -> InputManager:
+    def make(*specs: InputConfig, service: str = "thread", **kw: Any) -> InputManager:
         m = InputManager(specs, schema, inbox, clock, **kw)
-        m.open()
+        if service == "loop":
+            m.start(thread=False)
+            m.poll = lambda timeout=0.0: (m.serve_pass(1.0),  # type: ignore[method-assign]
+                                          select.select([], [], [], 0.002))[0]
+        else:
+            m.open()
         managers.append(m)
         return m
 
@@ -410,32 +418,7 @@ def test_trickling_client_does_not_stall_others_and_times_out(
         good.close()
 
 
-# Who serves the sockets: InputManager.poll (its selector thread's pass) or serve_pass (the
-# control loop's pass). Timeouts are swept on both paths.
-SERVICE = ["thread", "loop"]
-
-
-@pytest.fixture
-def served(schema: TargetSchema, inbox: TargetInbox, clock: FakeClock,
-           request: pytest.FixtureRequest) -> Iterator[Callable[..., InputManager]]:
-    """Factory for a manager driven from the test: `poll` ("thread") or `serve_pass` ("loop"),
-    whichever `manager.pump` does; the fake clock drives the timeouts."""
-    managers: list[InputManager] = []
-
-    def make(*specs: InputConfig, service: str, **kw: Any) -> InputManager:
-        m = InputManager(specs, schema, inbox, clock, **kw)
-        if service == "loop":
-            m.start(thread=False)
-            m.poll = lambda timeout=0.0: (m.serve_pass(1.0),  # type: ignore[method-assign]
-                                          select.select([], [], [], 0.002))[0]
-        else:
-            m.open()
-        managers.append(m)
-        return m
-
-    yield make
-    for m in managers:
-        m.stop()
+SERVICE = ["thread", "loop"]  # who serves the sockets (see the `opened` fixture)
 
 
 def drain(manager: InputManager, name: str, client: LineClient) -> None:
@@ -449,8 +432,8 @@ def drain(manager: InputManager, name: str, client: LineClient) -> None:
 
 @pytest.mark.parametrize("service", SERVICE)
 def test_discarding_an_over_long_line_counts_as_holding_a_partial_line(
-        served: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
-    m = served(spec("tcp", "127.0.0.1:0", max_message_bytes=100), service=service)
+        opened: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
+    m = opened(spec("tcp", "127.0.0.1:0", max_message_bytes=100), service=service)
     tcp = m.input("tcp")
     hog = LineClient.tcp(m)
     try:
@@ -470,9 +453,9 @@ def test_discarding_an_over_long_line_counts_as_holding_a_partial_line(
 
 @pytest.mark.parametrize("service", SERVICE)
 def test_the_partial_line_timer_starts_with_each_line(
-        served: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
+        opened: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
     """A client whose reads often end mid-line is not slow: only a line held too long is."""
-    m = served(spec("tcp", "127.0.0.1:0"), service=service)
+    m = opened(spec("tcp", "127.0.0.1:0"), service=service)
     c = LineClient.tcp(m)
     try:
         line = b'{"targets": {"elbow": 1}}'
@@ -491,8 +474,8 @@ def test_the_partial_line_timer_starts_with_each_line(
 
 @pytest.mark.parametrize("service", SERVICE)
 def test_idle_clients_are_dropped_and_keepalives_keep_a_client(
-        served: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
-    m = served(spec("tcp", "127.0.0.1:0", max_connections=2, idle_timeout=30.0), service=service)
+        opened: Callable[..., InputManager], clock: FakeClock, service: str) -> None:
+    m = opened(spec("tcp", "127.0.0.1:0", max_connections=2, idle_timeout=30.0), service=service)
     tcp = m.input("tcp")
     idle, kept = LineClient.tcp(m), LineClient.tcp(m)
     try:
@@ -518,13 +501,13 @@ def test_idle_clients_are_dropped_and_keepalives_keep_a_client(
 
 @pytest.mark.parametrize("service", SERVICE)
 def test_a_decoder_failure_is_a_rejection_not_a_dead_server(
-        served: Callable[..., InputManager], service: str) -> None:
+        opened: Callable[..., InputManager], service: str) -> None:
     def decoder(data: bytes, schema: TargetSchema, received: float, source: str) -> Any:
         if data.startswith(b"boom"):
             raise RecursionError("stand-in for any unexpected decoder failure")
         return parse_json_message(data, schema, received, source)
 
-    m = served(spec("tcp", "127.0.0.1:0"), service=service,
+    m = opened(spec("tcp", "127.0.0.1:0"), service=service,
                options={"tcp": {"decoder": decoder}})
     c = LineClient.tcp(m)
     try:

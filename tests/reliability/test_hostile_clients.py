@@ -47,6 +47,7 @@ def live(tmp_path_factory: pytest.TempPathFactory,
     runner = make_daemon(tmp_path_factory.mktemp("hostile"), input_service=request.param,
                          inputs=inputs)
     assert runner.daemon.inputs.served_from_loop == (request.param == "loop")
+    assert stream_input(runner, "idle").idle_timeout == 3600.0  # the config key reached it
     yield runner
     runner.stop()
     assert not runner.errors
@@ -93,34 +94,30 @@ def teleop_gets_in(inp: StreamInput) -> None:
         assert reply(teleop) == {"ok": True}
 
 
-def test_connections_discarding_an_over_long_line_time_out(live: DaemonThread) -> None:
-    inp = stream_input(live, "partial")
+def overrun(hog: socket.socket, inp: StreamInput) -> None:
+    hog.sendall(b"x" * (inp.max_bytes + 1000))          # no newline, ever
+    assert "line longer than" in reply(hog)["error"]    # discarding up to a newline now
 
-    def overrun(hog: socket.socket) -> None:
-        hog.sendall(b"x" * (inp.max_bytes + 1000))          # no newline, ever
-        assert "line longer than" in reply(hog)["error"]    # discarding up to a newline now
 
-    hogs = hold_every_slot(inp, overrun)
+def say_nothing(hog: socket.socket, inp: StreamInput) -> None:
+    pass
+
+
+@pytest.mark.parametrize(("name", "hold", "timeout"), [
+    ("partial", overrun, "partial_line_timeout"),
+    ("idle", say_nothing, "idle_timeout"),
+])
+def test_held_slots_are_freed_by_their_timeout(live: DaemonThread, name: str,
+                                               hold: Callable[[socket.socket, StreamInput], None],
+                                               timeout: str) -> None:
+    inp = stream_input(live, name)
+    normal = getattr(inp, timeout)
+    hogs = hold_every_slot(inp, lambda hog: hold(hog, inp))
     try:
-        inp.partial_line_timeout = 0.2  # shortened only now: the slots were full until here
+        setattr(inp, timeout, 0.2)  # shortened only now: the slots were full until here
         wait_for(lambda: inp.clients == 0)
     finally:
-        inp.partial_line_timeout = 10.0
-        for hog in hogs:
-            hog.close()
-    teleop_gets_in(inp)
-    assert inp.counters.clients_dropped >= SLOTS
-
-
-def test_idle_connections_time_out(live: DaemonThread) -> None:
-    inp = stream_input(live, "idle")
-    assert inp.idle_timeout == 3600.0                       # the config key reached the input
-    hogs = hold_every_slot(inp, lambda hog: None)          # connect, then say nothing
-    try:
-        inp.idle_timeout = 0.2
-        wait_for(lambda: inp.clients == 0)
-    finally:
-        inp.idle_timeout = 3600.0
+        setattr(inp, timeout, normal)
         for hog in hogs:
             hog.close()
     teleop_gets_in(inp)
