@@ -24,7 +24,10 @@ line and costs only its own connection.
 * at most ``_RECV_BYTES`` are read from a client per turn, and nothing more until the
   requests read are served, ``_REQUESTS_PER_TURN`` per turn, round robin;
 * a client whose unread replies would exceed ``max_unread_bytes`` (one reply of any size
-  may wait alone) is dropped.
+  may wait alone) is dropped;
+* a client that has sent nothing and has nothing waiting for ``idle_timeout`` seconds is
+  dropped, so silent connections cannot hold the ``MAX_CLIENTS`` slots (our own commands
+  connect once per request).
 """
 from __future__ import annotations
 
@@ -55,6 +58,7 @@ MAX_CLIENTS = 16
 # Replies a client has not read yet, beyond the kernel's socket buffer. A trace reply can
 # be a few MB on its own; one reply may wait alone whatever its size.
 MAX_UNREAD_REPLY_BYTES = 256 * 1024
+IDLE_TIMEOUT = 30.0
 SOCKET_MODE = 0o660
 _RECV_BYTES = 4096
 _REQUESTS_PER_TURN = 8
@@ -71,10 +75,11 @@ class SocketInUse(OSError):
 
 
 class _Client:
-    __slots__ = ("sock", "framer", "pending", "out")
+    __slots__ = ("sock", "framer", "pending", "out", "last_seen")
 
-    def __init__(self, sock: socket.socket) -> None:
+    def __init__(self, sock: socket.socket, now: float) -> None:
         self.sock = sock
+        self.last_seen = now  # last time it sent a byte or took one of its replies
         self.framer = LineFramer(MAX_REQUEST_BYTES)
         self.pending: deque[bytes | object] = deque()  # request lines read, not served yet
         self.out = bytearray()
@@ -105,9 +110,13 @@ class ControlServer:
     """Serves JSON-line requests on a Unix socket in a background thread."""
 
     def __init__(self, path: str | os.PathLike[str], *,
-                 max_unread_bytes: int = MAX_UNREAD_REPLY_BYTES) -> None:
+                 max_unread_bytes: int = MAX_UNREAD_REPLY_BYTES,
+                 idle_timeout: float = IDLE_TIMEOUT,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.path = Path(path)
         self.max_unread_bytes = max_unread_bytes
+        self.idle_timeout = idle_timeout
+        self._clock = clock
         self._handlers: dict[str, Handler] = {}
         self._sel: selectors.BaseSelector | None = None
         self._listener: socket.socket | None = None
@@ -119,7 +128,7 @@ class ControlServer:
         self._log = RateLimitedLog(log, time.monotonic)
         self.requests = 0
         self.errors = 0
-        self.clients_dropped = 0  # unread replies over the cap, or a failure serving them
+        self.clients_dropped = 0  # unread replies over the cap, idle, or a failure serving them
         self.register("commands", lambda req: {"commands": sorted(self._handlers)})
 
     # -- handlers -------------------------------------------------------------------
@@ -253,6 +262,16 @@ class ControlServer:
                     served.add(key.data)
             for client in list(self._busy - served):  # requests waiting, no socket event
                 self._turn(client, 0)
+            self._drop_idle()
+
+    def _drop_idle(self) -> None:
+        assert self._sel is not None
+        now = self._clock()
+        for key in list(self._sel.get_map().values()):
+            client = key.data
+            if (isinstance(client, _Client) and not client.pending and not client.out
+                    and now - client.last_seen > self.idle_timeout):
+                self._drop(client, f"idle for more than {self.idle_timeout:g} s")
 
     def _accept(self) -> None:
         assert self._sel is not None and self._listener is not None
@@ -266,7 +285,7 @@ class ControlServer:
             sock.close()
             return
         sock.setblocking(False)
-        self._sel.register(sock, selectors.EVENT_READ, _Client(sock))
+        self._sel.register(sock, selectors.EVENT_READ, _Client(sock, self._clock()))
 
     def _drop(self, client: _Client, reason: str | None = None) -> None:
         assert self._sel is not None
@@ -303,6 +322,7 @@ class ControlServer:
                 self._drop(client)
                 return
             if data:
+                client.last_seen = self._clock()
                 client.pending.extend(client.framer.feed(data))
         for _ in range(min(len(client.pending), _REQUESTS_PER_TURN)):
             line = client.pending.popleft()
@@ -334,6 +354,8 @@ class ControlServer:
                 self._drop(client)
                 return False
             del client.out[:sent]
+            if sent:
+                client.last_seen = self._clock()
         want = selectors.EVENT_READ | (selectors.EVENT_WRITE if client.out else 0)
         with contextlib.suppress(KeyError, ValueError):
             self._sel.modify(client.sock, want, client)

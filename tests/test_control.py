@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from servoflow.daemon.control import (
+    MAX_CLIENTS,
     MAX_REQUEST_BYTES,
     ControlError,
     ControlServer,
@@ -167,6 +168,32 @@ def test_a_client_not_reading_its_replies_is_dropped(tmp_path: Path) -> None:
         # it cost at most the cap plus what the kernel buffers took, not all n replies
         assert srv.requests < n / 2
         assert request(srv.path, {"cmd": "big"})["ok"] is True
+
+
+def test_silent_clients_cannot_hold_every_slot(tmp_path: Path) -> None:
+    """MAX_CLIENTS connections that never send: past idle_timeout (on the server's clock)
+    they are dropped and `status` is served again; a client still talking is kept."""
+    now = [1000.0]
+    srv = ControlServer(tmp_path / "c.sock", idle_timeout=30.0, clock=lambda: now[0])
+    srv.register("status", lambda req: {"status": {}})
+    with srv:
+        silent = [_connect(srv) for _ in range(MAX_CLIENTS - 1)]
+        talker = _connect(srv)
+        _wait_for(lambda: len(srv._sel.get_map()) - 2 == MAX_CLIENTS)
+        with _connect(srv) as late:
+            assert _lines(late, 1)[0] == {"ok": False, "error": "too many control clients"}
+        now[0] += 20.0
+        talker.sendall(b'{"cmd": "status"}\n')
+        assert _lines(talker, 1)[0]["ok"] is True
+        now[0] += 20.0                      # the silent ones: 40 s; the talker: 20 s
+        _wait_for(lambda: srv.clients_dropped == MAX_CLIENTS - 1)
+        for sock in silent:
+            assert sock.recv(64) == b""     # closed by the server
+            sock.close()
+        assert request(srv.path, {"cmd": "status"})["ok"] is True
+        talker.sendall(b'{"cmd": "status"}\n')
+        assert _lines(talker, 1)[0]["ok"] is True
+        talker.close()
 
 
 def test_one_client_pipelining_cannot_hold_up_another(tmp_path: Path) -> None:
