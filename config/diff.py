@@ -19,8 +19,8 @@ from servoflow.config.schema import RobotConfig, SafetyConfig
 # Fields a running daemon applies without restarting; everything else needs a restart.
 LIVE_DAEMON: frozenset[str] = frozenset({"stale_after", "log_level"})
 LIVE_JOINT: frozenset[str] = frozenset(
-    {"f", "zeta", "r", "min", "max", "max_velocity", "max_acceleration", "park", "temperature",
-     "voltage"}
+    {"f", "zeta", "r", "min", "max", "max_velocity", "max_acceleration", "approach_velocity", "park",
+     "temperature", "voltage"}
 )
 LIVE_GROUP: frozenset[str] = frozenset({"f", "zeta", "r"})
 # Policy, timeouts and thresholds: all of [safety].

@@ -465,9 +465,13 @@ class _Parser:
             optional = dict(
                 max_velocity=t.number("max_velocity", above=0.0),
                 max_acceleration=t.number("max_acceleration", above=0.0),
+                approach_velocity=t.number("approach_velocity", above=0.0),
                 period=t.number("period", above=0.0),
                 park=t.number("park"),
             )
+            vmax, approach = optional["max_velocity"], optional["approach_velocity"]
+            if vmax is not None and approach is not None and approach > vmax:
+                t.error("approach_velocity", f"must be at most max_velocity ({vmax:g}), got {approach!r}")
             park = optional["park"]
             if park is not None and lo is not None and hi is not None and not lo <= park <= hi:
                 t.error("park", f"must be within min and max ({lo!r} .. {hi!r}), got {park!r}")

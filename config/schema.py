@@ -14,6 +14,7 @@ the servo's centre tick moved by ``offset``; ``invert`` flips the direction.
 from __future__ import annotations
 
 import ipaddress
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +48,10 @@ DEFAULT_RATE_LIMITS = (1.0, 2000.0)  # rate_hz range we accept; beyond 2 kHz no 
 DEFAULT_MAX_MESSAGE_BYTES = 4096
 DEFAULT_SERIAL_INPUT_BAUD = 115_200
 DEFAULT_OSC_PREFIX = "/servoflow"
+# How fast a joint found outside its limits (at start, when its bus comes back, after a reload
+# narrowed them) is brought inside, when its ``approach_velocity`` is not set: slow enough to
+# watch and to stop by hand, and never faster than the joint's max_velocity.
+DEFAULT_APPROACH_DEG_S = 20.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -133,10 +138,19 @@ class JointConfig:
     r: float
     max_velocity: float | None = None
     max_acceleration: float | None = None
+    # Speed (units/s) at which a joint outside its limits is brought inside; None:
+    # DEFAULT_APPROACH_DEG_S in the robot's units, or max_velocity when that is lower.
+    approach_velocity: float | None = None
     period: float | None = None  # continuous rotation: wrap targets modulo period
     park: float | None = None  # pose for the park policies
     temperature: TemperatureLimits = field(default_factory=TemperatureLimits)
     voltage: VoltageLimits = field(default_factory=VoltageLimits)
+
+
+def default_approach_velocity(units: str) -> float:
+    """The approach speed of a joint that sets no ``approach_velocity``, in ``units``/s
+    (before its max_velocity caps it)."""
+    return DEFAULT_APPROACH_DEG_S if units == "deg" else math.radians(DEFAULT_APPROACH_DEG_S)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -34,6 +34,7 @@ import numpy as np
 
 from servoflow.config.schema import (
     LOOP_INPUTS_HZ, PROCESS_WORKER_HZ, BusConfig, DaemonConfig, JointConfig, RobotConfig,
+    default_approach_velocity,
 )
 from servoflow.drivers.errors import BusError, UnknownRegister
 
@@ -43,6 +44,7 @@ from .clock import Clock, RealClock
 from .follower import SecondOrderFollower
 from .gcpolicy import GcPolicy
 from .groups import OrientationGroups
+from .limit_ramps import LimitRamps, stopping_speed
 from .scheduler import Scheduler
 from .stream import TargetShaper
 from .targets import TargetInbox
@@ -53,6 +55,11 @@ START_READ_ATTEMPTS = 5
 # Share of a period the loop thread may spend serving socket inputs in one tick (when it
 # serves them): decoding and checking a message of 12 targets takes about 0.04 ms.
 INPUT_PASS_SHARE = 0.25
+# Share of a joint's acceleration cap that braking into its limits plans with. The rest
+# absorbs tick jitter: the cap is checked per tick, and a tick shorter than the one before
+# leaves less room to brake than planned; with 10 % kept, a tick up to 22 % shorter than
+# its predecessor still brakes within the cap.
+BRAKE_SHARE = 0.9
 # Registers that give a servo its own motion profile, zeroed at start (0 = unlimited) unless
 # the config keeps them: Dynamixel 2.0 profile velocity/acceleration, Dynamixel 1.0 moving
 # speed, Feetech goal speed and acceleration.
@@ -155,11 +162,28 @@ class ControlLoop:
         self._amax_mask = np.isfinite(self.amax)
         self._has_amax = bool(self._amax_mask.any())
         self.amax_finite = np.where(self._amax_mask, self.amax, 0.0)
+        self.brake_amax = self.amax_finite * BRAKE_SHARE
         self._b_d = np.zeros(n)
         self._b_rel = np.zeros(n)
         self._b_lim = np.zeros(n)
         self._b_mask = np.zeros(n, dtype=bool)
         self._b_over = np.zeros(n, dtype=bool)
+        # Braking into the limits (joints with an acceleration cap that are clamped).
+        self._lb_joints = self._amax_mask & self.clamped_joints
+        self._lb_bounds()
+        self._lb_d = np.zeros(n)
+        self._lb_s = np.zeros(n)
+        self._lb_t1 = np.zeros(n)
+        self._lb_t2 = np.zeros(n)
+        self._lb_lo = np.zeros(n, dtype=bool)
+        self._lb_hi = np.zeros(n, dtype=bool)
+        # Approach speed into the limits from outside them: as configured (or the default),
+        # never above max_velocity.
+        default = default_approach_velocity(config.daemon.units)
+        self._approach_set = np.array([default if j.approach_velocity is None else j.approach_velocity
+                                       for j in joints], dtype=float)
+        self.approach = np.minimum(self._approach_set, self.vmax)
+        self.ramps = LimitRamps(self.lo, self.hi, self.approach, self.amax, self.brake_amax, self._amax_mask)
         self._fresh = np.zeros(n, dtype=bool)
         self._any_fresh = False
         self._stale = np.ones(n, dtype=bool)
@@ -274,11 +298,10 @@ class ControlLoop:
         self._tick_scale = np.array([u.sign * u.ticks_per_unit for u in units])
         self._tick_zero = np.array([u.zero_tick for u in units])
         self._tick_max = np.array([float(u.max_tick) for u in units])
+        self.commanded[:] = present
         outside = self.clamped_joints & ((present < self.lo) | (present > self.hi))
         for k in np.flatnonzero(outside):
-            log.warning("joint %s starts at %.1f, outside its limits %g..%g: it will be moved to "
-                        "the nearest limit", self.names[k], present[k], self.lo[k], self.hi[k])
-        self.commanded[:] = present
+            self.approach_limits(int(k), float(self.lo[k]), float(self.hi[k]), "starts at")
         self.target[:] = np.where(self.wrap, present, np.clip(present, self.lo, self.hi))
         self.follower.reset(self.target, present, 0.0)
         self.groups.reset(present)
@@ -484,15 +507,42 @@ class ControlLoop:
         f.reset(x, y, yd)
         self.commanded[idx] = values
         self.commanded_velocity[idx] = 0.0
+        ramps = self.ramps
+        for k in idx:
+            # found outside its limits (moved by hand while away): brought in, not snapped
+            self.approach_limits(k, float(ramps.final_lo[k]), float(ramps.final_hi[k]), "restarts at")
         self.hold_at(idx, values)
         self.active[idx] = True
 
     def set_limits(self, joint: int, lo: float, hi: float) -> None:
-        """New limits for one joint (a reload). The target is clamped into them at once; the
-        command follows through the follower (callers narrow limits gradually around a
-        joint that sits outside the new ones)."""
+        """New limits for one joint, at once. The target is clamped into them; the command
+        follows through the follower (:meth:`approach_limits` closes in on a joint that
+        sits outside the new ones instead)."""
+        self._check_limits(joint, lo, hi)
+        self.ramps.cancel(joint, lo, hi)
+        self._apply_limits(joint, lo, hi)
+
+    def approach_limits(self, joint: int, lo: float, hi: float, why: str = "at") -> None:
+        """New limits for one joint (start, restart, a reload). When its command is outside
+        them, they first widen to reach it and then close in at the joint's approach speed,
+        carrying the joint (:mod:`.limit_ramps`) instead of clamping it inside in one write."""
+        self._check_limits(joint, lo, hi)
+        c = float(self.commanded[joint])
+        if self.wrap[joint]:
+            self.ramps.cancel(joint, lo, hi)
+            self._apply_limits(joint, lo, hi)
+            return
+        now_lo, now_hi = self.ramps.begin(joint, lo, hi, c)
+        self._apply_limits(joint, now_lo, now_hi)
+        if (now_lo, now_hi) != (lo, hi):
+            log.warning("joint %s: %s %.2f, outside its limits %g..%g: bringing it inside at %g/s",
+                        self.names[joint], why, c, lo, hi, self.approach[joint])
+
+    def _check_limits(self, joint: int, lo: float, hi: float) -> None:
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"joint {self.names[joint]}: limits must be finite with min < max, got {lo}..{hi}")
+
+    def _apply_limits(self, joint: int, lo: float, hi: float) -> None:
         self.lo[joint], self.hi[joint] = lo, hi
         if not self.wrap[joint]:
             self._clip_lo[joint], self._clip_hi[joint] = lo, hi
@@ -510,8 +560,31 @@ class ControlLoop:
         self._neg_vmax[joint] = -self.vmax[joint]
         self._amax_mask[joint] = math.isfinite(self.amax[joint])
         self.amax_finite[joint] = self.amax[joint] if self._amax_mask[joint] else 0.0
+        self.brake_amax[joint] = self.amax_finite[joint] * BRAKE_SHARE
         self._has_amax = bool(self._amax_mask.any())
         self.has_caps = bool(np.isfinite(self.vmax).any() or self._has_amax)
+        self._lb_joints[joint] = self._amax_mask[joint] and self.clamped_joints[joint]
+        self._lb_bounds()
+        self.approach[joint] = min(self._approach_set[joint], self.vmax[joint])
+
+    def _lb_bounds(self) -> None:
+        """The smallest and largest acceleration cap of the joints braked into their limits."""
+        self._any_lb = bool(self._lb_joints.any())
+        caps = self.brake_amax[self._lb_joints]
+        self._lb_amax_lo = float(caps.min()) if self._any_lb else 0.0
+        self._lb_amax_hi = float(caps.max()) if self._any_lb else 0.0
+
+    def set_approach(self, joint: int, approach_velocity: float | None) -> None:
+        """New approach speed for one joint (None = the default), capped by its max_velocity."""
+        if approach_velocity is None:
+            value = default_approach_velocity(self.config.daemon.units)
+        elif math.isfinite(approach_velocity) and approach_velocity > 0.0:
+            value = float(approach_velocity)
+        else:
+            raise ValueError(f"joint {self.names[joint]}: approach_velocity must be > 0 or absent, "
+                             f"got {approach_velocity!r}")
+        self._approach_set[joint] = value
+        self.approach[joint] = min(value, self.vmax[joint])
 
     # -- the tick --------------------------------------------------------------------------
     def tick(self) -> None:
@@ -531,6 +604,8 @@ class ControlLoop:
                 self.input_pass_errors += 1
                 if self.input_pass_errors <= 10:
                     log.exception("input pass failed")
+        if self.ramps.active and T > 0.0:
+            self._close_in(T)
         self._take_targets(now)
         self._advance(T, now)
         self._to_ticks(self.commanded)
@@ -641,6 +716,15 @@ class ControlLoop:
             self.groups.update(T, y)
         self._limit(y, T, x, xd)
 
+    def _close_in(self, T: float) -> None:
+        """Move the limits that close in on joints outside them (:mod:`.limit_ramps`)."""
+        self.ramps.step(T, self.lo, self.hi)
+        np.copyto(self._clip_lo, self.lo, where=self.clamped_joints)
+        np.copyto(self._clip_hi, self.hi, where=self.clamped_joints)
+        _clip(self.target, self._clip_lo, self._clip_hi)
+        self._lo_max = float(self._clip_lo.max())
+        self._hi_min = float(self._clip_hi.min())
+
     def _brake(self, v: np.ndarray, x: np.ndarray, xd: np.ndarray, T: float) -> None:
         """Limit the approach speed so that an acceleration-capped joint can still stop at
         its target: |v - xd| <= min(sqrt(2 a d), d / T) while closing a distance d. Without
@@ -669,6 +753,35 @@ class ControlLoop:
             d *= lim
             d += xd
             np.copyto(v, d, where=closing)
+
+    def _brake_limits(self, v: np.ndarray, T: float) -> None:
+        """Limit the speed toward a limit so that an acceleration-capped joint stops on it
+        within its cap (:func:`.limit_ramps.stopping_speed`), whatever it is chasing: a
+        feed-forward velocity or a ringing follower would otherwise carry it into the limit
+        at speed and the final clamp would stop it in one tick. ``v`` has passed the
+        acceleration clip, so a joint that keeps to this bound never needs more than its cap."""
+        d, t1, hi, lo = self._lb_d, self._lb_t1, self._lb_hi, self._lb_lo
+        c, mask = self.commanded, self._lb_joints
+        np.subtract(self.hi, c, out=d)
+        np.subtract(c, self.lo, out=t1)
+        # Cheap way out when no joint can be within its braking distance (most ticks): the
+        # bound is at least sqrt(2 a d) - a T / 2 at a distance d from the nearer limit.
+        near = min(float(np.min(d, where=mask, initial=math.inf)), float(np.min(t1, where=mask, initial=math.inf)))
+        np.abs(v, out=self._lb_t2)
+        fastest = float(np.max(self._lb_t2, where=mask, initial=0.0))
+        if (fastest + 0.5 * self._lb_amax_hi * T) ** 2 <= 2.0 * self._lb_amax_lo * near:
+            return
+        # distance ahead: to the upper limit when moving up, to the lower one when moving down
+        np.less(v, 0.0, out=lo)
+        np.copyto(d, t1, where=lo)
+        np.maximum(d, 0.0, out=d)
+        s = stopping_speed(d, self.brake_amax, T, self._lb_s, t1, self._lb_t2)
+        lo &= mask
+        np.greater(v, 0.0, out=hi)
+        hi &= mask
+        np.minimum(v, s, out=v, where=hi)
+        np.negative(s, out=s)
+        np.maximum(v, s, out=v, where=lo)
 
     def _limit(self, out: np.ndarray, T: float, x: np.ndarray, xd: np.ndarray) -> None:
         """Steps 4 and 5 of the module docstring: clamp, cap, clamp, with no wind-up.
@@ -704,6 +817,8 @@ class ControlLoop:
                 np.subtract(self.commanded_velocity, bound, out=self._v_lo)
                 np.add(self.commanded_velocity, bound, out=self._v_hi)
                 _clip(v, self._v_lo, self._v_hi)
+                if self._any_lb:
+                    self._brake_limits(v, T)
                 _clip(v, self._neg_vmax, self.vmax)
                 capped = self._capped
                 np.not_equal(v, want, out=capped)
@@ -725,6 +840,8 @@ class ControlLoop:
                     if self._clamp(out, fy, fyd, touched):
                         self._delta(out, self.commanded, v)
                         v /= T
+            if self.ramps.active:
+                self.ramps.pin(out, v, fy, fyd, touched, x, self.lo, self.hi, self.commanded, T)
             np.copyto(self.commanded_velocity, v, where=self.active)
         if driven is not None:
             # group joints: the per-joint followers shadow what the group commands, so a

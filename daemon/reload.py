@@ -7,8 +7,9 @@
    restart-needed ones (buses, ports, ids, models, offsets, rate, inputs, the set of joints).
 3. The live ones are applied on the loop thread, between ticks, without a jump: retuning
    keeps the follower's position and velocity; a limit that moves *inside* the joint's
-   current position does not snap the joint there but closes in at :data:`LIMIT_RAMP_DEG_S`
-   (:class:`LimitRamps`), carrying the joint along.
+   current position does not snap the joint there but closes in at the joint's approach
+   speed (:meth:`ControlLoop.approach_limits <servoflow.daemon.loop.ControlLoop.approach_limits>`),
+   carrying the joint along.
 4. The restart-needed ones are named in the log and in systemd's STATUS, and stay listed in
    ``servoflow status`` until the daemon is restarted.
 
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,7 +36,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-LIMIT_RAMP_DEG_S = 20.0   # how fast a limit that excludes the present command closes in
 APPLY_TIMEOUT = 2.0
 
 
@@ -53,52 +52,7 @@ class ReloadOutcome:
                 "restart_needed": list(self.restart_needed), "error": self.error}
 
 
-class LimitRamps:
-    """Limits that moved inside a joint's command, closing in gradually (a tick observer)."""
-
-    def __init__(self, loop: ControlLoop) -> None:
-        self.loop = loop
-        self._final: dict[int, tuple[float, float]] = {}
-        self._last = math.nan
-        rate = LIMIT_RAMP_DEG_S if loop.config.daemon.units == "deg" else math.radians(LIMIT_RAMP_DEG_S)
-        self.speed = rate
-
-    @property
-    def active(self) -> bool:
-        return bool(self._final)
-
-    def set(self, k: int, lo: float, hi: float) -> None:
-        """New limits for joint ``k`` (loop thread): at once when the command is inside them,
-        else widened to include it and narrowed every tick."""
-        loop = self.loop
-        c = float(loop.commanded[k])
-        if loop.config.joints[k].period is not None or lo <= c <= hi:
-            self._final.pop(k, None)
-            loop.set_limits(k, lo, hi)
-            return
-        self._final[k] = (lo, hi)
-        loop.set_limits(k, min(lo, c), max(hi, c))
-        self._last = loop.clock.monotonic()
-        log.info("joint %s: new limits %g..%g exclude its position %.2f: closing in at %g/s",
-                 loop.names[k], lo, hi, c, self.speed)
-
-    def on_tick(self, now: float) -> None:
-        if not self._final:
-            return
-        dt = now - self._last if self._last == self._last else 0.0
-        self._last = now
-        step = self.speed * max(dt, 0.0)
-        loop = self.loop
-        for k, (lo, hi) in list(self._final.items()):
-            cur_lo, cur_hi = float(loop.lo[k]), float(loop.hi[k])
-            new_lo = min(lo, cur_lo + step) if cur_lo < lo else lo
-            new_hi = max(hi, cur_hi - step) if cur_hi > hi else hi
-            loop.set_limits(k, new_lo, new_hi)
-            if new_lo == lo and new_hi == hi:
-                del self._final[k]
-
-
-def apply_live(loop: ControlLoop, diff: ConfigDiff, new_running: RobotConfig, ramps: LimitRamps,
+def apply_live(loop: ControlLoop, diff: ConfigDiff, new_running: RobotConfig,
                on_reconfigure: Callable[[], None] | None = None) -> tuple[str, ...]:
     """Apply ``diff.live`` to the loop (loop thread only); ``new_running`` is
     ``diff.apply_live(running)``. Returns the keys applied."""
@@ -113,7 +67,7 @@ def apply_live(loop: ControlLoop, diff: ConfigDiff, new_running: RobotConfig, ra
                 tuning.setdefault(c.name, {})[c.field] = float(c.new)
             elif c.field in ("min", "max"):
                 limits.add(c.name)
-            elif c.field in ("max_velocity", "max_acceleration"):
+            elif c.field in ("max_velocity", "max_acceleration", "approach_velocity"):
                 caps.add(c.name)
         elif c.section == "group" and c.name is not None:
             groups.add(c.name)
@@ -128,7 +82,7 @@ def apply_live(loop: ControlLoop, diff: ConfigDiff, new_running: RobotConfig, ra
     for name in limits:
         k = loop.index(name)
         jc = new_running.joints[k]
-        ramps.set(k, float(jc.min), float(jc.max))
+        loop.approach_limits(k, float(jc.min), float(jc.max), "new limits while it is at")
         schema = loop.inbox.schema
         for attr, value in (("minimum", jc.min), ("maximum", jc.max)):
             arr = getattr(schema, attr, None)
@@ -138,6 +92,7 @@ def apply_live(loop: ControlLoop, diff: ConfigDiff, new_running: RobotConfig, ra
         k = loop.index(name)
         jc = new_running.joints[k]
         loop.set_caps(k, jc.max_velocity, jc.max_acceleration)
+        loop.set_approach(k, jc.approach_velocity)
     for name in groups:
         g = new_running.group(name)
         for group in loop.groups.groups:
@@ -167,14 +122,9 @@ class Reloader:
         self.pending_restart: tuple[str, ...] = ()
         self.reloads = 0
         self.failures = 0
-        self.ramps: LimitRamps | None = None
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._again = False
-
-    def attach(self, loop: ControlLoop) -> None:
-        self.ramps = LimitRamps(loop)
-        loop.tick_observers.append(self.ramps.on_tick)
 
     def request(self) -> None:
         """Reload in the background; a request while one runs queues exactly one more."""
@@ -237,8 +187,7 @@ class Reloader:
         after = diff.apply_live(running)
         if not diff.needs_restart:
             after = dataclasses.replace(after, source=new.source, digest=new.digest)
-        ramps = self.ramps if self.ramps is not None else LimitRamps(loop)
-        fut = loop.submit(lambda: apply_live(loop, diff, after, ramps, self.on_reconfigure))
+        fut = loop.submit(lambda: apply_live(loop, diff, after, self.on_reconfigure))
         try:
             applied = fut.result(timeout=APPLY_TIMEOUT)
         except TimeoutError:

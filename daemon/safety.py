@@ -15,9 +15,10 @@ Every joint is in one state:
              carry on. ``servoflow reboot JOINT`` clears it (:mod:`.reboot_cmd`).
 ``offline``  its bus port is gone (USB unplugged, adapter reset) or the servo stopped
              answering. The bus worker retries with exponential back-off; when positions come
-             back the joint restarts from the *present* position (follower reset there,
-             target := present, goal := present, torque on), never from the command it was
-             given before the outage.
+             back the joint restarts from the *present* position (goal := present and torque
+             on, then follower and target := present), never from the command it was given
+             before the outage; found outside its limits, it is brought inside at its
+             approach speed.
 ``limited``  a temperature or voltage limit was crossed: the joint holds (torque on, no new
              goals) or is released (torque off), per the threshold's ``action``, until the
              value is back below the warning level; then it restarts from present.
@@ -198,6 +199,7 @@ class _Joint:
     reading_at: float = math.nan    # checked_at of the last temperature/voltage reading seen
     streak: int = 0                 # consecutive readings agreeing on a limit / on clear
     warn_streak: int = 0
+    epoch: int = 0                  # bumped by every restart and stop: a late re-arm is ignored
 
 
 @dataclass
@@ -398,6 +400,7 @@ class SafetySupervisor:
         if state == OFFLINE and j.state == OK:
             log.warning("joint %s: %s; not commanding it until it answers again", j.config.name, reason)
         j.state, j.reason, j.since = state, reason, now
+        j.epoch += 1
         self.loop.deactivate([j.index])
         if release:
             servo_id = j.config.id
@@ -410,17 +413,24 @@ class SafetySupervisor:
     def restart_joint(self, k: int, present_ticks: int, why: str, now: float | None = None, *,
                       rearm: bool = True) -> Recovery:
         """Restart joint ``k`` from ``present_ticks``: goal := present and torque on (a job on
-        its bus worker, unless the caller did it: ``rearm=False``), follower and target :=
-        present in the loop. Loop thread only."""
+        its bus worker, unless the caller did it: ``rearm=False``), then follower and target
+        := present in the loop. Loop thread only.
+
+        With a re-arm the loop takes the joint back only once the job is done: a goal the
+        loop posted meanwhile could reach the servo before the job's goal := present, which
+        would then pull it back to where it started."""
         loop = self.loop
         j = self.joints[k]
         now = loop.clock.monotonic() if now is None else now
         angle = float(loop.units_of(j.config.name).from_ticks(present_ticks))
+        j.epoch += 1
         if rearm:
-            servo_id = j.config.id
+            servo_id, epoch = j.config.id, j.epoch
             self._job(j.bus, lambda bus: rearm_servo(bus, servo_id, present_ticks),
-                      f"re-arm joint {j.config.name}", lambda exc: self._rearm_failed(k, exc))
-        loop.restart_joints([k], [angle])
+                      f"re-arm joint {j.config.name}", lambda exc: self._rearm_failed(k, exc),
+                      lambda: self._resume(k, angle, epoch))
+        else:
+            loop.restart_joints([k], [angle])
         log.info("joint %s %s: restarting from its present position %.2f", j.config.name, why, angle)
         j.state, j.reason, j.warning, j.since = OK, "", "", now
         j.resumed_at = now
@@ -443,10 +453,18 @@ class SafetySupervisor:
         """After a successful reboot (the servo answered without error): restart from present."""
         return self.restart_joint(k, present_ticks, why, rearm=rearm)
 
+    def _resume(self, k: int, angle: float, epoch: int) -> None:
+        """The re-arm of joint ``k`` is done: the loop commands it again from ``angle``, unless
+        the joint was stopped or restarted since (loop thread)."""
+        j = self.joints[k]
+        if j.state == OK and j.epoch == epoch:
+            self.loop.restart_joints([k], [angle])
+
     def _job(self, bus: str, fn: Callable[[Any], Any], what: str,
-             on_error: Callable[[BaseException], None] | None = None) -> None:
+             on_error: Callable[[BaseException], None] | None = None,
+             on_done: Callable[[], None] | None = None) -> None:
         """Run ``fn(bus)`` on the bus's worker; a failure is logged, and ``on_error`` then runs
-        on the loop thread."""
+        on the loop thread, as ``on_done`` does after a success."""
         worker = self.loop.workers.get(bus)
         if worker is None:
             return
@@ -457,6 +475,8 @@ class SafetySupervisor:
                 return
             exc = f.exception()
             if exc is None:
+                if on_done is not None:
+                    self.loop.submit(on_done)
                 return
             self.counters.job_errors += 1
             log.warning("%s on bus %s failed: %s", what, bus, exc)

@@ -48,7 +48,6 @@ class ServiceLayer:
         assert loop is not None
         self.supervisor = SafetySupervisor(loop)
         self.supervisor.attach()
-        self.reloader.attach(loop)
         self.watchdog = Watchdog(self.notifier, LoopHealth(loop), status_line=self.status_line)
         loop.tick_observers.append(self.watchdog.on_tick)
         if self.watchdog.interval is not None:

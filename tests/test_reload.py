@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from servoflow.config.loader import load_config
-from servoflow.daemon.reload import LIMIT_RAMP_DEG_S, ReloadOutcome, Reloader
+from servoflow.config.schema import DEFAULT_APPROACH_DEG_S
+from servoflow.daemon.reload import ReloadOutcome, Reloader
 
 from service_rig import ROBOT_TOML, Rig, max_goal_step, rig_for
 
@@ -23,7 +24,6 @@ def robot(tmp_path: Path) -> tuple[Path, Rig, Reloader]:
     path.write_text(ROBOT)
     rig = rig_for(load_config(path))
     reloader = Reloader(path, lambda: rig.loop, on_reconfigure=rig.supervisor.reconfigure)
-    reloader.attach(rig.loop)
     return path, rig, reloader
 
 
@@ -78,7 +78,7 @@ def test_limit_inside_the_position_closes_in_gradually(robot) -> None:
     assert outcome.ok and "joint 'shoulder'.max" in outcome.applied
     rig.run(2.5)
     ticks = rig.goal_ticks("shoulder")[n - 1:]
-    per_tick = LIMIT_RAMP_DEG_S / 250 * rig.loop.units_of("shoulder").ticks_per_unit
+    per_tick = DEFAULT_APPROACH_DEG_S / 250 * rig.loop.units_of("shoulder").ticks_per_unit
     assert max_goal_step(ticks) <= per_tick + 2          # carried along, no snap
     assert rig.loop.commanded[0] <= 30.0 + 1e-9 and rig.loop.hi[0] == 30.0
     rig.send({"shoulder": 80.0})                          # the new limit holds
