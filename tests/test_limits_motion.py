@@ -156,3 +156,101 @@ def test_reconnect_outside_the_limits_waits_for_the_rearm_then_closes_in() -> No
     per_tick = DEFAULT_APPROACH_DEG_S * PERIOD * rig.loop.units_of("a0").ticks_per_unit
     assert np.diff(goals).max() <= per_tick + 1   # + 1: rounding to whole ticks
     assert servo.registers["torque_enable"] == 1
+
+
+# -- item: braking into a limit within max_acceleration ------------------------------------------
+
+LIVELY = dict(min=-90.0, max=90.0, max_velocity=200.0, max_acceleration=2000.0, f=3.0, zeta=0.1, r=2.0)
+# The three streams: a feed-forward velocity carrying the joint into its limit, a ringing
+# follower overshooting its target into it, the same to the lower limit.
+INTO_LIMIT = [(89.0, 150.0, 90.0), (89.0, None, 90.0), (-89.0, -40.0, -90.0)]
+
+
+def stream_into_limit(rig: Rig, target: float, velocity: float | None, seconds: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """A 50 Hz stream of ``target`` (with ``velocity``) for ``seconds``: every tick's time and
+    commanded angle."""
+    due = [rig.clock.monotonic()]
+
+    def send() -> None:
+        now = rig.clock.monotonic()
+        if now >= due[0]:
+            rig.inbox.put(TargetMessage({"j1": target}, {} if velocity is None else {"j1": velocity}, {},
+                                        now, "test"))
+            due[0] += 0.02
+
+    times = []
+    path = commanded_run(rig, seconds, each=lambda: (send(), times.append(rig.clock.monotonic())))
+    assert rig.loop.scheduler is not None
+    times = times[1:] + [rig.loop.scheduler.now]
+    return np.array(times), path
+
+
+def peak_acceleration(times: np.ndarray, path: np.ndarray) -> float:
+    T = np.diff(times)
+    v = np.diff(path) / T
+    return float(np.abs(np.diff(v) / T[1:]).max())
+
+
+@pytest.mark.parametrize("rate", [250.0, 1000.0])
+@pytest.mark.parametrize("target,velocity,limit", INTO_LIMIT)
+def test_acceleration_cap_holds_into_the_limit(rate: float, target: float, velocity: float | None,
+                                               limit: float) -> None:
+    rig = make_rig((joint("j1", 1, **LIVELY),), rate=rate)
+    times, path = stream_into_limit(rig, target, velocity)
+    # constant ticks: the cap holds exactly (the tolerance is floating-point rounding only)
+    assert peak_acceleration(times, path) <= 2000.0 * (1 + 1e-6)
+    assert np.abs(path).max() <= 90.0
+    if velocity is not None:
+        assert path[-1] == limit                  # carried all the way there, not short of it
+
+
+def test_braking_into_a_limit_under_tick_jitter() -> None:
+    """Ticks that wake up late by 0.2 ms on average (5 % of the period, exponentially
+    distributed). The cap is checked per tick, and a tick shorter than the one before it
+    leaves less room to brake than was planned: braking needs a change of velocity of
+    ``a (T_prev + T) / 2`` where the tick allows ``a T``. The brake plans with BRAKE_SHARE of
+    the cap, which covers a tick up to 22 % shorter than its predecessor; beyond that the
+    excess is exactly that ratio, and no more (no wind-up, no clamp stop at the limit)."""
+    from servoflow.daemon.clock import Jitter
+    from servoflow.daemon.loop import BRAKE_SHARE
+
+    shortest = 1.0
+    for seed in range(3):
+        rig = make_rig((joint("j1", 1, **LIVELY),), jitter=Jitter(mean_extra=0.05 * PERIOD, seed=seed))
+        for target, velocity, _limit in INTO_LIMIT:
+            times, path = stream_into_limit(rig, target, velocity, seconds=1.5)
+            T = np.diff(times)
+            v = np.diff(path) / T
+            accel = np.abs(np.diff(v) / T[1:])
+            allowed = 2000.0 * np.maximum(1.0, BRAKE_SHARE * (T[:-1] + T[1:]) / (2.0 * T[1:]))
+            assert (accel <= allowed * (1 + 1e-6)).all(), (seed, target, (accel / allowed).max())
+            shortest = min(shortest, float((T[1:] / T[:-1]).min()))
+    assert shortest < 0.7            # the jitter did produce ticks much shorter than the last
+
+
+def test_without_caps_the_limit_is_still_the_clamp() -> None:
+    rig = make_rig((joint("j1", 1, min=-90.0, max=90.0, f=3.0, zeta=0.1, r=2.0),))
+    times, path = stream_into_limit(rig, 89.0, 150.0)
+    v = np.diff(path) / np.diff(times)
+    assert path.max() == 90.0 and np.abs(v).max() > 300.0    # uncapped, as before
+    assert rig.loop.clamp_hits[0] > 0
+
+
+# -- the config key ------------------------------------------------------------------------------
+
+def test_approach_velocity_is_validated_and_applies_live(tmp_path: Path) -> None:
+    path = tmp_path / "robot.toml"
+    path.write_text(ROBOT_TOML.replace("park = 0.0", "park = 0.0\napproach_velocity = 5.0", 1))
+    cfg = load_config(path)
+    assert cfg.joint("shoulder").approach_velocity == 5.0 and cfg.joint("elbow").approach_velocity is None
+    for bad, why in (("approach_velocity = 0.0", "must be greater than 0"),
+                     ("approach_velocity = 50.0\nmax_velocity = 40.0", "must be at most max_velocity (40)")):
+        path.write_text(ROBOT_TOML.replace("park = 0.0", f"park = 0.0\n{bad}", 1))
+        with pytest.raises(ConfigError, match=r"joint\[0\] 'shoulder'\.approach_velocity") as err:
+            load_config(path)
+        assert why in str(err.value)
+    from servoflow.config.diff import diff_configs
+
+    path.write_text(ROBOT_TOML.replace("park = 0.0", "park = 0.0\napproach_velocity = 7.5", 1))
+    diff = diff_configs(cfg, load_config(path))
+    assert [c.key for c in diff.live] == ["joint 'shoulder'.approach_velocity"] and not diff.restart
