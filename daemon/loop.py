@@ -11,13 +11,15 @@ Per tick, on absolute deadlines (see :mod:`.scheduler`):
    state is moved onto the limit with its outward velocity removed, so it leaves the limit as
    soon as the target does instead of first unwinding an integrator that kept running;
 5. apply the optional per-joint velocity and acceleration caps, writing what was actually
-   commanded back into the follower state (again no wind-up), then clamp once more -- the
+   commanded back into the follower state (again no wind-up); an acceleration-capped joint
+   also brakes so as to stop on its limits within the cap. Then clamp once more -- the
    limits are the last word;
 6. convert to ticks and post one goal snapshot per bus to that bus's worker thread
    (:mod:`.bus_worker`), which does the sync write; the loop never waits for a port.
 
 Start-up reads every servo's present position and starts the follower there, holding it
-until the first target arrives (no jump at start). A joint whose stream has been silent for
+until the first target arrives (no jump at start); a servo outside its joint's limits is
+brought inside at the joint's approach speed (:mod:`.limit_ramps`), as after a reconnect. A joint whose stream has been silent for
 ``stale_after`` seconds holds its last target.
 """
 from __future__ import annotations
@@ -170,6 +172,10 @@ class ControlLoop:
         self._b_over = np.zeros(n, dtype=bool)
         # Braking into the limits (joints with an acceleration cap that are clamped).
         self._lb_joints = self._amax_mask & self.clamped_joints
+        self._lb_top = np.zeros(n)       # their limits, +-inf for the other joints
+        self._lb_bottom = np.zeros(n)
+        self._lb_weight = np.zeros(n)    # 1.0 for them, 0.0 for the others
+        self._lb_off = np.zeros(n, dtype=bool)
         self._lb_bounds()
         self._lb_d = np.zeros(n)
         self._lb_s = np.zeros(n)
@@ -549,6 +555,7 @@ class ControlLoop:
             self.target[joint] = min(max(self.target[joint], lo), hi)
         self._lo_max = float(self._clip_lo.max())
         self._hi_min = float(self._clip_hi.min())
+        self._lb_limits()
 
     def set_caps(self, joint: int, max_velocity: float | None, max_acceleration: float | None) -> None:
         """New velocity/acceleration caps for one joint (None = no cap)."""
@@ -573,6 +580,15 @@ class ControlLoop:
         caps = self.brake_amax[self._lb_joints]
         self._lb_amax_lo = float(caps.min()) if self._any_lb else 0.0
         self._lb_amax_hi = float(caps.max()) if self._any_lb else 0.0
+        np.copyto(self._lb_weight, self._lb_joints, casting="unsafe")
+        np.logical_not(self._lb_joints, out=self._lb_off)
+        self._lb_limits()
+
+    def _lb_limits(self) -> None:
+        self._lb_top.fill(math.inf)
+        np.copyto(self._lb_top, self._clip_hi, where=self._lb_joints)
+        self._lb_bottom.fill(-math.inf)
+        np.copyto(self._lb_bottom, self._clip_lo, where=self._lb_joints)
 
     def set_approach(self, joint: int, approach_velocity: float | None) -> None:
         """New approach speed for one joint (None = the default), capped by its max_velocity."""
@@ -724,6 +740,8 @@ class ControlLoop:
         _clip(self.target, self._clip_lo, self._clip_hi)
         self._lo_max = float(self._clip_lo.max())
         self._hi_min = float(self._clip_hi.min())
+        if self._any_lb:
+            self._lb_limits()
 
     def _brake(self, v: np.ndarray, x: np.ndarray, xd: np.ndarray, T: float) -> None:
         """Limit the approach speed so that an acceleration-capped joint can still stop at
@@ -762,19 +780,21 @@ class ControlLoop:
         acceleration clip, so a joint that keeps to this bound never needs more than its cap."""
         d, t1, hi, lo = self._lb_d, self._lb_t1, self._lb_hi, self._lb_lo
         c, mask = self.commanded, self._lb_joints
-        np.subtract(self.hi, c, out=d)
-        np.subtract(c, self.lo, out=t1)
+        np.subtract(self._lb_top, c, out=d)
+        np.subtract(c, self._lb_bottom, out=t1)
         # Cheap way out when no joint can be within its braking distance (most ticks): the
         # bound is at least sqrt(2 a d) - a T / 2 at a distance d from the nearer limit.
-        near = min(float(np.min(d, where=mask, initial=math.inf)), float(np.min(t1, where=mask, initial=math.inf)))
+        near = min(float(d.min()), float(t1.min()))
         np.abs(v, out=self._lb_t2)
-        fastest = float(np.max(self._lb_t2, where=mask, initial=0.0))
+        self._lb_t2 *= self._lb_weight
+        fastest = float(self._lb_t2.max())
         if (fastest + 0.5 * self._lb_amax_hi * T) ** 2 <= 2.0 * self._lb_amax_lo * near:
             return
         # distance ahead: to the upper limit when moving up, to the lower one when moving down
         np.less(v, 0.0, out=lo)
         np.copyto(d, t1, where=lo)
         np.maximum(d, 0.0, out=d)
+        np.copyto(d, 0.0, where=self._lb_off)     # their inf distances would make NaNs
         s = stopping_speed(d, self.brake_amax, T, self._lb_s, t1, self._lb_t2)
         lo &= mask
         np.greater(v, 0.0, out=hi)

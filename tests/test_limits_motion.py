@@ -15,7 +15,7 @@ from servoflow.config.loader import ConfigError, load_config
 from servoflow.config.schema import DEFAULT_APPROACH_DEG_S
 from servoflow.daemon.targets import TargetMessage
 
-from service_rig import ROBOT_TOML, Rig, joint, make_rig
+from service_rig import ROBOT_TOML, Rig, joint, make_rig, rig_for
 
 RATE = 250.0
 PERIOD = 1.0 / RATE
@@ -254,3 +254,13 @@ def test_approach_velocity_is_validated_and_applies_live(tmp_path: Path) -> None
     path.write_text(ROBOT_TOML.replace("park = 0.0", "park = 0.0\napproach_velocity = 7.5", 1))
     diff = diff_configs(cfg, load_config(path))
     assert [c.key for c in diff.live] == ["joint 'shoulder'.approach_velocity"] and not diff.restart
+    # applied by a reload, and used by the next limits that close in
+    from servoflow.daemon.reload import Reloader
+    from test_reload import reload
+
+    rig = rig_for(cfg)
+    assert rig.loop.approach.tolist() == [5.0, DEFAULT_APPROACH_DEG_S]
+    outcome = reload(rig, Reloader(path, lambda: rig.loop))
+    assert outcome.ok and rig.loop.approach.tolist() == [7.5, DEFAULT_APPROACH_DEG_S]
+    rig.loop.set_caps(0, 3.0, None)               # a lower max_velocity caps it
+    assert rig.loop.approach[0] == 3.0
