@@ -19,8 +19,8 @@ Per tick, on absolute deadlines (see :mod:`.scheduler`):
 
 Start-up reads every servo's present position and starts the follower there, holding it
 until the first target arrives (no jump at start); a servo outside its joint's limits is
-brought inside at the joint's approach speed (:mod:`.limit_ramps`), as after a reconnect. A joint whose stream has been silent for
-``stale_after`` seconds holds its last target.
+brought inside at the joint's approach speed (:mod:`.limit_ramps`), as after a reconnect.
+A joint whose stream has been silent for ``stale_after`` seconds holds its last target.
 """
 from __future__ import annotations
 
