@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from .bus_worker import BusCounters, BusWorker, ServoHealth
+from .forkserver import ForkServer, WorkerProcess
 from .latency import LatencyStats
 
 log = logging.getLogger(__name__)
@@ -178,39 +179,6 @@ def unpack_error(packed: tuple[str, str, str, dict[str, Any]]) -> BaseException:
 
 
 # -- the daemon's side ---------------------------------------------------------------------
-class ChildHandle:
-    """A forked child by pid: poll / wait / kill, reaped exactly once."""
-
-    def __init__(self, pid: int) -> None:
-        self.pid = pid
-        self.returncode: int | None = None
-
-    def poll(self) -> int | None:
-        if self.returncode is None:
-            try:
-                pid, status = os.waitpid(self.pid, os.WNOHANG)
-            except ChildProcessError:
-                self.returncode = -1
-                return self.returncode
-            if pid:
-                self.returncode = os.waitstatus_to_exitcode(status)
-        return self.returncode
-
-    def wait(self, timeout: float) -> int | None:
-        deadline = time.monotonic() + timeout
-        while self.poll() is None:
-            if time.monotonic() >= deadline:
-                return None
-            time.sleep(0.005)
-        return self.returncode
-
-    def kill(self) -> None:
-        if self.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.pid, signal.SIGKILL)
-            self.wait(5.0)
-
-
 class GoalPoster:
     """The loop's end of the goal channel: same ``post`` as GoalMailbox, never blocks."""
 
@@ -269,6 +237,7 @@ class ProcessBusWorker:
         period: float | None = None,
         realtime_priority: int | None = None,
         log_level: int | None = None,
+        forkserver: ForkServer | None = None,
     ) -> None:
         self.name = name
         self.spec = spec
@@ -285,7 +254,10 @@ class ProcessBusWorker:
         self.last_goals = np.zeros(n, dtype=np.int64)
         self.last_write_at = math.nan
         self.up = True
-        self.proc: ChildHandle | None = None
+        # None: the worker starts a fork server of its own and ends it with itself
+        self.forkserver = forkserver
+        self._own_server = forkserver is None
+        self.proc: WorkerProcess | None = None
         self._ctl: Connection | None = None
         self.mailbox: GoalPoster | None = None  # type: ignore[assignment]
         self._send_lock = threading.Lock()
@@ -303,15 +275,15 @@ class ProcessBusWorker:
 
     # -- lifecycle --------------------------------------------------------------------
     def launch(self) -> None:
-        """Fork the child and hand it its set-up (non-blocking: see :meth:`wait_ready`).
+        """Have the fork server fork the child and hand it its set-up (returns once the
+        child exists; see :meth:`wait_ready`).
 
-        A fork, not a fresh interpreter: the child shares the daemon's already imported
-        pages copy-on-write (numpy, the drivers, the SDKs), which costs about 12 MB (PSS)
-        per bus instead of about 25 MB (bench/loop.py) and starts in milliseconds. What a
-        fork of a threaded process must not do, it does not: the child keeps only its three
-        channel ends and the standard streams open, logs through a handler of its own,
-        never returns into the daemon's code, freezes the inherited heap (no collection
-        runs inherited finalizers) and leaves with ``os._exit``."""
+        A fork, not a fresh interpreter per bus: the child shares the server's imported pages
+        (numpy, the drivers, the SDKs) copy-on-write and starts in milliseconds. Not a fork
+        of the daemon either, which runs threads (daemon/forkserver.py). The child keeps only
+        its three channel ends and the standard streams open, logs through a handler of its
+        own, freezes the inherited heap (no collection touches the shared pages) and leaves
+        with ``os._exit``."""
         ctl_parent, ctl_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         goal_parent, goal_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         rep_parent, rep_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -323,18 +295,19 @@ class ProcessBusWorker:
             "log_level": self.log_level, "present": self.present.tolist(),
             "last_goals": self.last_goals.tolist(),
         }
-        keep = (ctl_child.fileno(), goal_child.fileno(), rep_child.fileno())
-        pid = os.fork()
-        if pid == 0:      # the child: never returns
-            code = 1
-            try:
-                gc.freeze()
-                code = child_main(keep, setup)
-            finally:
-                os._exit(code)
-        for end in (ctl_child, goal_child, rep_child):
-            end.close()
-        self.proc = ChildHandle(pid)
+        if self.forkserver is None:
+            self.forkserver = ForkServer(log_level=self.log_level)
+        try:
+            self.proc = self.forkserver.fork_worker(
+                setup, (ctl_child.fileno(), goal_child.fileno(), rep_child.fileno()))
+        except BaseException:
+            for end in (ctl_parent, goal_parent, rep_parent):
+                end.close()
+            self._close_own_server()
+            raise
+        finally:
+            for end in (ctl_child, goal_child, rep_child):
+                end.close()
         goal_parent.setblocking(False)
         rep_parent.setblocking(False)
         self._reports = rep_parent
@@ -389,6 +362,11 @@ class ProcessBusWorker:
             with contextlib.suppress(OSError):
                 self._reports.close()
         self._fail_pending(RuntimeError(f"bus {self.name}: worker stopped"))
+        self._close_own_server()
+
+    def _close_own_server(self) -> None:
+        if self._own_server and self.forkserver is not None:
+            self.forkserver.close()
 
     @property
     def alive(self) -> bool:

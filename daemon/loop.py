@@ -38,6 +38,7 @@ from servoflow.config.schema import (
 from servoflow.drivers.errors import BusError, UnknownRegister
 
 from .bus_process import BusSpec, ProcessBusWorker
+from .forkserver import ForkServer
 from .bus_worker import BusWorker
 from .clock import Clock, RealClock
 from .follower import SecondOrderFollower
@@ -101,12 +102,14 @@ class ControlLoop:
         threaded: bool = True,
         gc_policy: GcPolicy | None = None,
         bus_specs: Mapping[str, BusSpec] | None = None,
+        forkserver: ForkServer | None = None,
     ) -> None:
         self.config = config
         self.buses = dict(buses)
         # How a worker process reopens each bus; buses without one (objects handed in, a
         # mock) are worked by threads.
         self.bus_specs = dict(bus_specs or {})
+        self.forkserver = forkserver    # shared by the worker processes (None: one each)
         self.inbox = inbox
         self.clock: Clock = clock if clock is not None else RealClock()
         self.threaded = threaded
@@ -305,7 +308,7 @@ class ControlLoop:
                           for k, sid in zip(plan.joints, plan.ids)}
                 worker = ProcessBusWorker(plan.name, replace(spec, models=models), plan.ids,
                                           feedback_hz=bus_cfg.feedback_hz, period=self.period,
-                                          realtime_priority=_below(rt_priority))
+                                          realtime_priority=_below(rt_priority), forkserver=self.forkserver)
             else:
                 worker = BusWorker(plan.name, self.buses[plan.name], plan.ids,
                                    feedback_hz=bus_cfg.feedback_hz, clock=self.clock.monotonic,

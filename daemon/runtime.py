@@ -27,8 +27,9 @@ from servoflow.config.schema import RobotConfig
 from .bus_process import BusSpec
 from .clock import Clock, RealClock
 from .control import ControlError, ControlServer
+from .forkserver import ForkServer
 from .inputs.manager import InputManager
-from .loop import ControlLoop, inputs_in_loop
+from .loop import ControlLoop, inputs_in_loop, uses_process
 from .presets import Params, TuningError, checked, number
 from .service import ServiceLayer
 from .targets import TargetInbox, TargetSchema
@@ -65,6 +66,8 @@ class Daemon:
         self.inputs: InputManager | None = None
         self.loop: ControlLoop | None = None
         self.control = ControlServer(self.control_path)
+        # Forks the bus worker processes (daemon/forkserver.py); started only if a bus has one.
+        self.forkserver = ForkServer()
         self.state = "created"
         self.started_at = math.nan
         self._signals: deque[int] = deque()
@@ -86,12 +89,14 @@ class Daemon:
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval, 0.1 / self.config.daemon.rate_hz))
         try:
+            if self._uses_processes():
+                self.forkserver.start()     # first: waits for its imports (see ForkServer.start)
             self.control.start()
             self.inputs = InputManager(self.config.inputs, self.schema, self.inbox, self.clock)
             self.inputs.open()
             self.buses = self._open_buses()
             self.loop = ControlLoop(self.config, self.buses, self.inbox, clock=self.clock,
-                                    bus_specs=self._bus_specs())
+                                    bus_specs=self._bus_specs(), forkserver=self.forkserver)
             self.loop.start()
             self.tuning.attach(self.loop)
             in_loop = inputs_in_loop(self.config.daemon)
@@ -105,6 +110,11 @@ class Daemon:
         self.started_at = self.clock.monotonic()
         self.state = "running"
         self.service.started()
+
+    def _uses_processes(self) -> bool:
+        cfg = self.config
+        return self._given_buses is None and any(
+            uses_process(b, cfg.daemon.rate_hz) for b in cfg.buses if cfg.joints_on(b.name))
 
     def _bus_specs(self) -> dict[str, BusSpec]:
         """How worker processes reopen the buses this daemon opened (none for buses handed
@@ -185,6 +195,7 @@ class Daemon:
                 self.service.after_loop_stop()   # workers stopped, buses still open: release
             except Exception:
                 log.exception("stop policy (after the loop) failed")
+        self.forkserver.close()     # after the workers: it would kill them
         self.control.stop()
         if self._given_buses is None:
             for name, bus in self.buses.items():

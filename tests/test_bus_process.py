@@ -103,6 +103,67 @@ def test_each_bus_has_its_own_process(rig: Rig) -> None:
     assert all(rig.worker(name).alive for name in pids)
 
 
+def parent_of(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("PPid:"))
+
+
+def test_workers_are_forked_by_a_single_threaded_process_not_the_daemon(rig: Rig) -> None:
+    # A fork copies every lock in its current state but only the forking thread: the
+    # process that forks a worker must have no other thread (the daemon here has many).
+    for name in rig.loop.workers:
+        forker = parent_of(rig.worker(name).pid)  # type: ignore[arg-type]
+        threads = os.listdir(f"/proc/{forker}/task")
+        assert threads == [str(forker)], f"bus {name}: forked by a process with {len(threads)} threads"
+        assert forker != os.getpid() and forker == rig.daemon.forkserver.pid
+
+
+def test_a_lock_another_thread_holds_at_the_launch_is_free_in_the_child(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The child's port opening takes a lock that another thread of this process holds while
+    # the child is created. Forked from this process, the child would hold a copy of that
+    # lock, locked for ever, and never open its port.
+    import servoflow.drivers.bus as drivers_bus
+    lock = threading.Lock()
+    real_open_bus = drivers_bus.open_bus
+
+    def open_bus_locked(*args: object, **kwargs: object) -> object:
+        with lock:
+            return real_open_bus(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(drivers_bus, "open_bus", open_bus_locked)
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with lock:
+            held.set()
+            release.wait(30.0)
+
+    base = load_config(demo_config_path())
+    cfg = replace(base, buses=tuple(replace(b, port=str(tmp_path / b.name)) for b in base.buses))
+    holder = threading.Thread(target=hold, daemon=True)
+    with EmulatedRobot(cfg).start():
+        b = cfg.buses[0]
+        from servoflow.daemon.bus_process import BusSpec
+        ids = [j.id for j in cfg.joints_on(b.name)]
+        w = ProcessBusWorker(b.name, BusSpec(b.protocol, b.port, b.baudrate,
+                                             models={j.id: j.model for j in cfg.joints_on(b.name)}),
+                             ids, feedback_hz=50.0, period=0.005)
+        w.present[:] = 2048
+        w.last_goals[:] = 2048
+        holder.start()
+        assert held.wait(5.0)
+        try:
+            w.launch()
+            release.set()
+            w.wait_ready(10.0)
+            assert w.alive
+        finally:
+            release.set()
+            w.stop()
+        holder.join(5.0)
+
+
 def test_goals_cross_to_the_servos_and_present_comes_back(rig: Rig) -> None:
     rig.send(shoulder=20.0, neck_yaw=-15.0)
     wait_for(lambda: abs(rig.goal_angle("shoulder") - 20.0) < 0.5 and abs(rig.goal_angle("neck_yaw") + 15.0) < 0.5,
