@@ -41,7 +41,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from servoflow.daemon.forkserver import without_blas_threads
+
+without_blas_threads()      # as the servoflow command does: the daemon's fork server is forked
+import numpy as np  # noqa: E402
 
 from servoflow.config.schema import BusConfig, DaemonConfig, InputConfig, JointConfig, RobotConfig
 from servoflow.daemon.clock import RealClock, set_thread_realtime
@@ -78,7 +81,10 @@ def rss_mb() -> float:
 
 
 def _worker_pids(loop: Any) -> list[int]:
-    return [pid for w in loop.workers.values() if (pid := getattr(w, "pid", None)) is not None]
+    """The bus worker processes and the fork server that forks them (part of the daemon)."""
+    pids = [pid for w in loop.workers.values() if (pid := getattr(w, "pid", None)) is not None]
+    server = getattr(getattr(loop, "forkserver", None), "pid", None)
+    return pids + [server] if pids and server is not None else pids
 
 
 def daemon_cpu_seconds(loop: Any) -> float:

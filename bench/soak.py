@@ -39,7 +39,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from servoflow.daemon.forkserver import without_blas_threads
+
+without_blas_threads()      # as the servoflow command does: the daemon's fork server is forked
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from loop import daemon_memory_mb, free_udp_port, robot_config, smaps_mb  # noqa: E402  (bench/loop.py: the same robot)
@@ -229,6 +232,9 @@ def process_rss_mb(loop: Any) -> dict[str, float]:
         pid = getattr(worker, "pid", None)
         if pid is not None:
             out[f"bus {name}"] = smaps_mb(pid, "Rss")
+    server = getattr(getattr(loop, "forkserver", None), "pid", None)
+    if len(out) > 1 and server is not None:
+        out["fork server"] = smaps_mb(server, "Rss")
     return out
 
 

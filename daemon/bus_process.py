@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from .bus_worker import BusCounters, BusWorker, ServoHealth
-from .forkserver import ForkServer, WorkerProcess
+from .forkserver import ForkServer, WorkerProcess, close_inherited
 from .latency import LatencyStats
 
 log = logging.getLogger(__name__)
@@ -749,7 +749,7 @@ def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
         signal.signal(sig, signal.SIG_IGN)
     with contextlib.suppress(ValueError):
         signal.set_wakeup_fd(-1)
-    _close_inherited(keep)
+    close_inherited(keep)
     _own_logging(cfg["name"], cfg["log_level"])
     ctl_fd, goal_fd, rep_fd = keep
     ctl = Connection(ctl_fd)
@@ -768,17 +768,6 @@ def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
     finally:
         child.close()
     return 0
-
-
-def _close_inherited(keep: Sequence[int]) -> None:
-    """Close every descriptor but the standard streams and ``keep``: an inherited port,
-    input socket or pseudo-terminal held open here would outlive its owner's close (an
-    emulator's unplug, a restart binding the same address)."""
-    lo = 3
-    for fd in sorted(keep):
-        os.closerange(lo, fd)
-        lo = fd + 1
-    os.closerange(lo, os.sysconf("SC_OPEN_MAX") if hasattr(os, "sysconf") else 65536)
 
 
 def _own_logging(name: str, level: int) -> None:

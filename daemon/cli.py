@@ -14,6 +14,8 @@ import signal
 import sys
 from collections.abc import Sequence
 
+from .forkserver import without_blas_threads
+
 # (subcommand module, one-line help) in the order shown by --help.
 COMMANDS: tuple[str, ...] = (
     "servoflow.daemon.demo_cmd",
@@ -53,6 +55,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Hold the signals back until the command either installs its own handlers (it sets
     # handles_stop_signals and unblocks them itself) or runs with the default behaviour.
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    # Before numpy's first import: a daemon without a BLAS pool can fork its bus workers'
+    # server while it has a single thread (daemon/forkserver.py).
+    without_blas_threads()
     owned = False
     try:
         parser = build_parser()

@@ -2,12 +2,20 @@
 
 A fork copies the whole address space but only the calling thread: a lock another thread
 held at that moment (a module import in progress, a stream's buffer, a library's own) is held
-for ever in the child. The daemon always runs threads (control socket, inputs, job threads;
-numpy's BLAS pool from the first import), so it never forks a worker itself. It starts a
-*fork server* instead: a fresh interpreter, exec'd (nothing of the daemon's memory, locks
-included, survives an exec), that imports what a worker needs, keeps to one thread and forks
-a worker whenever the daemon asks. The workers share the server's imported pages
-copy-on-write, as they shared the daemon's before.
+for ever in the child. A running daemon has threads (control socket, inputs, job threads),
+so it never forks a worker itself. A *fork server* does, on request: a process that keeps to
+one thread and imports what a worker needs, so each worker shares its pages copy-on-write and
+starts in milliseconds.
+
+How the server comes to be depends on the daemon at that moment:
+
+* the daemon still has a single thread (``servoflow run`` and ``demo``: the server is the
+  first thing the daemon starts, and the command line keeps numpy's BLAS pool away): the
+  server is *forked* and shares everything the daemon had imported;
+* it has threads already (a daemon embedded in a larger program, the tests): the server is
+  *exec'd* fresh (nothing of the daemon's memory, locks included, survives an exec) and
+  imports on its own, at the price of its own copy of the interpreter's heap and numpy
+  (about 15 MB PSS for two buses, bench/loop.py).
 
 Over one SOCK_SEQPACKET socketpair, pickled tuples (the daemon is the only peer):
 
@@ -36,7 +44,6 @@ import pickle
 import select
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -54,7 +61,7 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 # A BLAS pool would make the server multi-threaded from its first import; the workers'
 # vectors are a few servos long and gain nothing from one either.
 SINGLE_THREADED_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-_BOOT = "import sys; from servoflow.daemon.forkserver import serve_main; sys.exit(serve_main(sys.argv[1:]))"
+_BOOT = "import sys; from servoflow.daemon.forkserver import serve; sys.exit(serve(*map(int, sys.argv[1:])))"
 
 
 class ForkServerError(RuntimeError):
@@ -67,6 +74,57 @@ def thread_count() -> int:
         return len(os.listdir("/proc/self/task"))
     except OSError:
         return threading.active_count()
+
+
+def without_blas_threads() -> None:
+    """Keep numpy's BLAS pool from starting, unless the environment asks for one: to be
+    called before numpy's first import (a daemon's vectors are a few servos long)."""
+    for name, value in SINGLE_THREADED_ENV.items():
+        os.environ.setdefault(name, value)
+
+
+def close_inherited(keep: Sequence[int]) -> None:
+    """Close every descriptor but the standard streams and ``keep``: an inherited port,
+    input socket or pseudo-terminal held open here would outlive its owner's close (an
+    emulator's unplug, a restart binding the same address)."""
+    lo = 3
+    for fd in sorted(keep):
+        os.closerange(lo, fd)
+        lo = fd + 1
+    os.closerange(lo, os.sysconf("SC_OPEN_MAX") if hasattr(os, "sysconf") else 65536)
+
+
+class ChildProcess:
+    """A child of this process by pid: poll / wait / kill, reaped exactly once."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:
+                self.returncode = -1
+                return self.returncode
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float) -> int | None:
+        deadline = time.monotonic() + timeout
+        while self.poll() is None:
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.005)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+            self.wait(STOP_TIMEOUT)
 
 
 def _send(sock: socket.socket, msg: tuple[Any, ...], fds: Sequence[int] = ()) -> None:
@@ -106,7 +164,8 @@ class ForkServer:
 
     def __init__(self, *, log_level: int | None = None) -> None:
         self.log_level = logging.getLogger("servoflow").getEffectiveLevel() if log_level is None else log_level
-        self._proc: subprocess.Popen[bytes] | None = None
+        self._proc: ChildProcess | None = None
+        self.forked = False       # how the server was made (see the module docstring)
         self._sock: socket.socket | None = None
         self._reader: threading.Thread | None = None
         self._start_lock = threading.Lock()
@@ -135,23 +194,42 @@ class ForkServer:
 
     def _spawn(self) -> None:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        env = {**os.environ, **SINGLE_THREADED_ENV}
-        # Blocked in this thread, the stop signals are blocked in the exec'd server too
-        # until it ignores them: a Ctrl-C during its start-up cannot kill it.
-        previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-P", "-c", _BOOT, str(theirs.fileno()), str(self.log_level)],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)
+            self.forked = thread_count() == 1
+            pid = self._fork(theirs.fileno()) if self.forked else self._exec(theirs.fileno())
         except OSError as exc:
             ours.close()
             raise ForkServerError(f"cannot start the fork server: {exc}") from exc
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
             theirs.close()
+        self._proc = ChildProcess(pid)
         self._sock = ours
         self._reader = threading.Thread(target=self._receive, name="servoflow-forkserver-rx", daemon=True)
         self._reader.start()
+
+    def _fork(self, fd: int) -> int:
+        # Blocked across the fork, the stop signals stay blocked in the server until it
+        # ignores them: a Ctrl-C at that moment cannot kill it.
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            pid = os.fork()
+            if pid == 0:      # the server: never returns
+                code = 1
+                try:
+                    code = serve(fd, self.log_level, forked=True)
+                finally:
+                    os._exit(code)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        return pid
+
+    def _exec(self, fd: int) -> int:
+        os.set_inheritable(fd, True)
+        return os.posix_spawn(
+            sys.executable, [sys.executable, "-P", "-c", _BOOT, str(fd), str(self.log_level)],
+            {**os.environ, **SINGLE_THREADED_ENV},
+            file_actions=[(os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0)],
+            setsigmask=STOP_SIGNALS)     # blocked until the server ignores them (see _fork)
 
     def fork_worker(self, setup: Mapping[str, Any], fds: Sequence[int],
                     timeout: float = START_TIMEOUT) -> WorkerProcess:
@@ -204,13 +282,10 @@ class ForkServer:
                 sock.shutdown(socket.SHUT_RDWR)     # the server sees the end; the reader wakes
             if self._reader is not None:
                 self._reader.join(timeout)
-            try:
-                proc.wait(timeout + EXIT_GRACE)
-            except subprocess.TimeoutExpired:
+            if proc.wait(timeout + EXIT_GRACE) is None:
                 log.warning("fork server %d still running %.1f s after its close; killing it",
                             proc.pid, timeout + EXIT_GRACE)
                 proc.kill()
-                proc.wait(timeout)
             sock.close()
 
     def _receive(self) -> None:
@@ -260,14 +335,17 @@ class ForkServer:
 
 
 # -- the server's side ---------------------------------------------------------------------
-def serve_main(argv: Sequence[str]) -> int:
-    """The exec'd server: ``argv`` is the socket's descriptor and the log level."""
+def serve(fd: int, log_level: int, *, forked: bool = False) -> int:
+    """The server's life on the socket ``fd``; returns its exit code."""
     for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
-    fd, level = int(argv[0]), int(argv[1])
-    logging.basicConfig(level=level, stream=sys.stderr,
-                        format="%(levelname)s servoflow fork server: %(message)s")
+    if forked:
+        gc.freeze()      # the daemon's heap: never collected here, its pages stay shared
+        close_inherited((fd,))
+    else:
+        logging.basicConfig(level=log_level, stream=sys.stderr,
+                            format="%(levelname)s servoflow fork server: %(message)s")
     # What every worker runs, imported once here and shared by all of them.
     import servoflow.daemon.bus_process
     import servoflow.drivers.bus  # noqa: F401

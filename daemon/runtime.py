@@ -90,7 +90,7 @@ class Daemon:
         sys.setswitchinterval(min(self._switch_interval, 0.1 / self.config.daemon.rate_hz))
         try:
             if self._uses_processes():
-                self.forkserver.start()     # first: waits for its imports (see ForkServer.start)
+                self._start_forkserver()
             self.control.start()
             self.inputs = InputManager(self.config.inputs, self.schema, self.inbox, self.clock)
             self.inputs.open()
@@ -110,6 +110,17 @@ class Daemon:
         self.started_at = self.clock.monotonic()
         self.state = "running"
         self.service.started()
+
+    def _start_forkserver(self) -> None:
+        """First of all, while ``servoflow run`` or ``demo`` has a single thread: the server
+        is then forked (daemon/forkserver.py). The drivers are imported before, so the server
+        and its workers share them with this process."""
+        from servoflow.drivers.bus import bus_class
+
+        for b in self.config.buses:
+            with contextlib.suppress(ValueError):   # an unknown protocol fails when it opens
+                bus_class(b.protocol)
+        self.forkserver.start()
 
     def _uses_processes(self) -> bool:
         cfg = self.config

@@ -2,8 +2,9 @@
 
 Bus workers are its children, not the daemon's: it must report their ends, kill them when
 asked, and take them with it when the daemon closes it or dies, while surviving the stop
-signals meant for the whole service. (Who forks the workers, and why, is checked in
-tests/test_bus_process.py.)
+signals meant for the whole service. ``servoflow run`` forks it from its single thread; a
+daemon embedded in this (threaded) test process gets an exec'd one. (Who forks the workers,
+and why, is checked in tests/test_bus_process.py.)
 """
 from __future__ import annotations
 
@@ -113,6 +114,10 @@ def test_the_daemon_dying_ends_the_server_and_the_workers(tmp_path: Path) -> Non
             (server,) = children_of(daemon.pid)
             workers = children_of(server)
             assert len(workers) == 2
+            # `servoflow run` starts the server while it has one thread: forked, not exec'd,
+            # so the server and the workers share the daemon's pages
+            cmdline = Path(f"/proc/{daemon.pid}/cmdline").read_bytes()
+            assert Path(f"/proc/{server}/cmdline").read_bytes() == cmdline
             # the stop signals a service manager sends to every process: the park still needs the workers
             for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
                 os.kill(server, sig)
