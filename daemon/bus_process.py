@@ -6,7 +6,8 @@ loop: a loop thread waking for its deadline waits until the worker reaches a blo
 call or the switch interval expires. At 500-1000 Hz with two buses that wait dominated the
 loop's tick lateness (bench/loop.py). :class:`ProcessBusWorker` has the same surface as the
 thread worker for the loop, the safety supervisor, status and tuning, and runs the unchanged
-``BusWorker`` in a forked child that opens its own connection to the port.
+``BusWorker`` in a child that opens its own connection to the port, forked on request by the
+daemon's single-threaded fork server (daemon/forkserver.py), never by the daemon itself.
 
 Three socketpairs per bus, so the kernel orders everything (no shared memory whose stores a
 weakly ordered CPU, e.g. a Raspberry Pi's, could show out of order):
@@ -744,7 +745,8 @@ class _ReportingWorker(BusWorker):
 
 
 def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
-    """The forked child's life (see ProcessBusWorker.launch); returns its exit code."""
+    """The child's life, from the fork server's fork (see ProcessBusWorker.launch); returns
+    its exit code."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     with contextlib.suppress(ValueError):

@@ -15,7 +15,7 @@ How the server comes to be depends on the daemon at that moment:
 * it has threads already (a daemon embedded in a larger program, the tests): the server is
   *exec'd* fresh (nothing of the daemon's memory, locks included, survives an exec) and
   imports on its own, at the price of its own copy of the interpreter's heap and numpy
-  (about 15 MB PSS for two buses, bench/loop.py).
+  (about 7 MB PSS more than a forked server, bench/loop.py).
 
 Over one SOCK_SEQPACKET socketpair, pickled tuples (the daemon is the only peer):
 
