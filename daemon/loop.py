@@ -38,10 +38,10 @@ from servoflow.config.schema import (
 from servoflow.drivers.errors import BusError, UnknownRegister
 
 from .bus_process import BusSpec, ProcessBusWorker
-from .forkserver import ForkServer
 from .bus_worker import BusWorker
 from .clock import Clock, RealClock
 from .follower import SecondOrderFollower
+from .forkserver import ForkServer
 from .gcpolicy import GcPolicy
 from .groups import OrientationGroups
 from .scheduler import Scheduler
