@@ -87,9 +87,11 @@ class TraceRing:
             at[idx] = worker.present_at
         self.seq += 1  # published last: a reader never sees a half-written row as complete
 
-    def read(self, since: int, limit: int, cols: np.ndarray) -> tuple[int, dict[str, np.ndarray]]:
+    def read(self, since: int, limit: int,
+             cols: np.ndarray) -> tuple[int, int, dict[str, np.ndarray]]:
         """Rows ``since`` .. (at most ``limit`` of them, oldest first) that are still intact;
-        returns the first row's sequence number and copies of the columns."""
+        returns the first row's sequence number, the end of the ring as this read saw it
+        (the writer may be further by now) and copies of the columns."""
         end = self.seq
         start = max(since, end - self.capacity + 1, 0)
         stop = min(end, start + limit)
@@ -107,7 +109,7 @@ class TraceRing:
             cut = min(safe - start, stop - start)
             rows = {k: v[cut:] for k, v in rows.items()}
             start += cut
-        return start, rows
+        return start, end, rows
 
 
 @dataclass
@@ -331,7 +333,7 @@ class TuningService:
         # bounded replies (~60k numbers): a client far behind catches up over several polls
         limit = min(limit, max(100, 60_000 // max(1, len(names))))
         cols = np.array([self.names.index(n) for n in names], dtype=np.intp)
-        first, rows = ring.read(since, limit, cols)
+        first, end, rows = ring.read(since, limit, cols)
         present = (rows["present_ticks"] - self._zero[cols]) / self._scale[cols]
         present[np.isnan(rows["present_at"])] = np.nan
         joints = {
@@ -342,7 +344,7 @@ class TuningService:
         got = len(rows["t"])
         return {
             "rate_hz": self.config.daemon.rate_hz, "units": self.config.daemon.units,
-            "first": first, "next": first + got, "end": ring.seq, "dropped": max(0, first - since),
+            "first": first, "next": first + got, "end": end, "dropped": max(0, first - since),
             "t": rows["t"].tolist(), "joints": joints,
             "events": [e.as_dict() for e in tuple(self._events) if e.seq >= since],
             "step": self._step_state(),

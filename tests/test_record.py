@@ -134,12 +134,12 @@ def test_trace_ring_wraps_and_reports_lost_rows() -> None:
         worker.present[:] = (k, -k)
         worker.present_at[:] = k * 0.01
         ring.record(k * 0.01, np.array([k, 2 * k], float), np.array([k + 0.5, 0.0]), [(np.array([0, 1]), worker)])
-    first, rows = ring.read(0, 100, np.array([1]))
-    assert first == 13 and rows["t"].tolist() == pytest.approx([k * 0.01 for k in range(13, 20)])
+    first, end, rows = ring.read(0, 100, np.array([1]))
+    assert first == 13 and end == 20 and rows["t"].tolist() == pytest.approx([k * 0.01 for k in range(13, 20)])
     assert rows["target"][:, 0].tolist() == [2.0 * k for k in range(13, 20)]
     assert rows["present_ticks"][:, 0].tolist() == [-float(k) for k in range(13, 20)]
-    first, rows = ring.read(15, 2, np.array([0, 1]))
-    assert first == 15 and rows["target"].tolist() == [[15.0, 30.0], [16.0, 32.0]]
+    first, end, rows = ring.read(15, 2, np.array([0, 1]))
+    assert first == 15 and end == 20 and rows["target"].tolist() == [[15.0, 30.0], [16.0, 32.0]]
 
 
 def test_termplot_strip_and_sparkline() -> None:
