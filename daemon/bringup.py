@@ -36,6 +36,7 @@ from servoflow.drivers.errors import (
     CorruptReply,
     EepromLocked,
     PortError,
+    PortInUse,
     PortNotFound,
     PortPermissionDenied,
 )
@@ -69,6 +70,9 @@ def port_problem(exc: PortError) -> BringupError:
             "group: `sudo usermod -aG dialout $USER`, then log out and in again.", EXIT_USAGE)
     if isinstance(exc, PortNotFound):
         return BringupError(f"cannot open {exc.port}: no such device. {exc.hint}.", EXIT_USAGE)
+    if isinstance(exc, PortInUse):     # the hint says what to do about its holder
+        return BringupError(f"cannot open {exc.port}: {exc.reason}. {exc.hint[:1].upper()}{exc.hint[1:]}.",
+                            EXIT_USAGE)
     hint = f" ({exc.hint})" if exc.hint else ""
     return BringupError(f"cannot open {exc.port}: {exc.reason}{hint}", EXIT_USAGE)
 

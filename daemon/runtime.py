@@ -23,12 +23,13 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from servoflow.config.schema import RobotConfig
+from servoflow.drivers.portlock import PortClaim
 
 from .bus_process import BusSpec
 from .clock import Clock, RealClock
 from .control import ControlError, ControlServer
 from .inputs.manager import InputManager
-from .loop import ControlLoop, inputs_in_loop
+from .loop import ControlLoop, inputs_in_loop, uses_process
 from .presets import Params, TuningError, checked, number
 from .service import ServiceLayer
 from .targets import TargetInbox, TargetSchema
@@ -111,7 +112,10 @@ class Daemon:
         in as objects: those stay with threads in this process)."""
         if self._given_buses is not None:
             return {}
-        return {b.name: BusSpec(b.protocol, b.port, b.baudrate, options=dict(self._bus_options))
+        # This process keeps the ports' locks; a worker process accepts them as its own.
+        claim = PortClaim(role="daemon", owner_pid=os.getpid())
+        return {b.name: BusSpec(b.protocol, b.port, b.baudrate,
+                                options={"port_claim": claim, **self._bus_options})
                 for b in self.config.buses if b.name in self.buses}
 
     def _open_buses(self) -> dict[str, Any]:
@@ -126,8 +130,12 @@ class Daemon:
                     log.warning("bus %s has no joints; not opening %s", bus.name, bus.port)
                     continue
                 models = {j.id: j.model for j in self.config.joints_on(bus.name) if j.model}
+                # The lock is held here for the daemon's life. TIOCEXCL is left to a bus
+                # worker process, which opens its own connection after this one.
+                claim = PortClaim(role="daemon",
+                                  tty_exclusive=not uses_process(bus, self.config.daemon.rate_hz))
                 opened[bus.name] = open_bus(bus.protocol, bus.port, bus.baudrate, models=models,
-                                            **self._bus_options)
+                                            **{"port_claim": claim, **self._bus_options})
                 log.info("bus %s: %s on %s at %d bit/s", bus.name, bus.protocol, bus.port, bus.baudrate)
         except BaseException:
             for b in opened.values():

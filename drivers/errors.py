@@ -16,7 +16,7 @@ from servoflow.drivers.tables import RegisterValueError, UnknownModel, UnknownRe
 
 __all__ = [
     "BusClosed", "BusError", "BusTimeout", "CorruptReply", "EepromLocked", "InvalidId", "NotSupported",
-    "PortError", "PortGone", "PortNotFound", "PortPermissionDenied", "ReadOnlyRegister",
+    "PortError", "PortGone", "PortInUse", "PortNotFound", "PortPermissionDenied", "ReadOnlyRegister",
     "RegisterValueError", "ServoCommandError", "ServoError", "ServoHardwareError",
     "UnknownModel", "UnknownRegister", "ValueOutOfRange",
 ]
@@ -46,6 +46,28 @@ class PortNotFound(PortError):
 
 class PortPermissionDenied(PortError):
     """The device exists but this user may not open it (on Linux: not in ``dialout``)."""
+
+
+class PortInUse(PortError):
+    """Another process holds the port's lock (see :mod:`servoflow.drivers.portlock`).
+
+    ``pid`` and ``command`` name the holder (None / "" when it could not be read), ``role``
+    is what it said it is (``"daemon"`` for a servoflow daemon)."""
+
+    def __init__(self, port: str, pid: int | None, command: str = "", role: str = "") -> None:
+        self.pid = pid
+        self.command = command
+        self.role = role
+        who = "the servoflow daemon" if role == "daemon" else "another process"
+        if pid is not None:
+            who += f" (pid {pid}" + (f": {command})" if command else ")")
+        if role == "daemon":
+            hint = ("stop the daemon first (`sudo systemctl stop servoflow`, or Ctrl-C its "
+                    "`servoflow run`), or work through it: `servoflow status`, `servoflow tune`, "
+                    "`servoflow reboot JOINT`")
+        else:
+            hint = "stop that program first; only one program may drive a port"
+        super().__init__(port, f"in use by {who}", hint)
 
 
 class PortGone(BusError):

@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 
 from servoflow.drivers.bus import Bus, BusStats
 from servoflow.drivers.errors import BusTimeout, PortGone
+from servoflow.drivers.portlock import PortClaim
 from servoflow.drivers.sdkport import SdkPort
 from servoflow.drivers.tables import Model
 from servoflow.drivers.transport import Timing, Transport, default_latency_s
@@ -47,14 +48,17 @@ class SerialBus(Bus):
         sysfs_root: Path = Path("/sys"),
         raise_on_hardware_error: bool = True,
         transport: Transport | None = None,
+        port_claim: PortClaim | None = None,
         **kwargs: Any,
     ) -> None:
+        """``port_claim``: how the port is locked against other programs (default: this
+        process takes its lock; see :mod:`servoflow.drivers.portlock`)."""
         super().__init__(models=models, retries=retries, raise_on_hardware_error=raise_on_hardware_error, **kwargs)
         self.port = port
         if latency_s is None:
             latency_s = default_latency_s(port, sysfs_root)
         self.timing = Timing(int(baudrate), latency_s, return_delay_s, margin_s)
-        self.transport = transport or Transport(port, int(baudrate), echo=echo)
+        self.transport = transport or Transport(port, int(baudrate), echo=echo, claim=port_claim)
         self.transport.open()
         self.sdk_port = SdkPort(self.transport, self.timing)
         self._next_reopen = 0.0

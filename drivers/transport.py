@@ -18,7 +18,11 @@ input with ``flush()``, which drops nothing. Here:
   ``select`` per call and its ``timeout`` setter re-runs the whole termios configuration,
   which at 6 servos per bus was a third of the driver's CPU per tick;
 * I/O errors (USB unplug) become :class:`~servoflow.drivers.errors.PortGone` and the port can
-  be reopened by :meth:`Transport.reopen` when the device is back.
+  be reopened by :meth:`Transport.reopen` when the device is back;
+* one owner per port: a local device is locked (:mod:`.portlock`) *before* it is opened --
+  opening a tty already changes its modem lines and settings under whoever drives it -- and
+  the lock is kept from the first open until :meth:`Transport.close`, across every reopen.
+  A serial tty also gets TIOCEXCL (see :func:`make_exclusive`).
 """
 from __future__ import annotations
 
@@ -37,7 +41,9 @@ from typing import Any
 
 import serial
 
+from servoflow.drivers import portlock
 from servoflow.drivers.errors import PortError, PortGone, PortNotFound, PortPermissionDenied
+from servoflow.drivers.portlock import PortClaim, PortLock
 
 log = logging.getLogger(__name__)
 
@@ -180,11 +186,14 @@ class Transport:
         *,
         echo: bool = False,
         opener: Opener | None = None,
+        claim: PortClaim | None = None,
     ) -> None:
         self.url = url
         self.baudrate = baudrate
         self.echo = echo
         self._opener = opener
+        self.claim = claim or PortClaim()
+        self._locks: dict[str, PortLock] = {}   # by key; held from the first open until close()
         self._ser: Any = None
         self._fd: int | None = None  # set: the fast path on the port's file descriptor
         self._timeout: float | None = None
@@ -199,14 +208,28 @@ class Transport:
         return self._ser is not None
 
     def open(self) -> None:
+        """Open the port; raises a :class:`PortError` (:class:`PortInUse` naming the holder
+        when another process has the port)."""
         if self._ser is not None:
             return
+        dev = device_path(self.url)     # None: a network bridge or loop://, nothing to share
+        keys = portlock.lock_keys(dev) if dev is not None else ()
+        taken = portlock.claim_all(keys, self.claim, port=self.url, held=self._locks)
         try:
             opener = self._opener or serial.serial_for_url
             ser = opener(self.url, baudrate=self.baudrate, timeout=0.0, do_not_open=True)
             ser.open()
         except (serial.SerialException, OSError, ValueError) as exc:
+            for lock in taken:
+                lock.release()
             raise _port_error(self.url, exc) from exc
+        self._locks.update((lock.key, lock) for lock in taken)
+        # A device back under another name (replugged while its old node was still open):
+        # the old node is not ours to keep.
+        for key in [k for k in self._locks if k not in keys]:
+            self._locks.pop(key).release()
+        if self.claim.tty_exclusive:
+            make_exclusive(ser, self.url)
         self._ser = ser
         self._timeout = 0.0
         fd = getattr(ser, "fd", None)
@@ -217,6 +240,14 @@ class Transport:
             pass
 
     def close(self) -> None:
+        """Close the port for good and give up its lock."""
+        self._close_port()
+        locks, self._locks = self._locks, {}
+        for lock in locks.values():
+            lock.release()
+
+    def _close_port(self) -> None:
+        """Close the device but keep the lock (the port is gone and will be reopened)."""
         ser, self._ser = self._ser, None
         self._fd = None
         if ser is not None:
@@ -226,8 +257,9 @@ class Transport:
                 pass
 
     def reopen(self) -> None:
-        """Close and open again (after an unplug); raises PortGone while the device is away."""
-        self.close()
+        """Close and open again (after an unplug); raises PortGone while the device is away.
+        The lock stays held meanwhile: nobody else can take the port in the gap."""
+        self._close_port()
         try:
             self.open()
         except PortError as exc:
@@ -250,7 +282,7 @@ class Transport:
         return self._ser
 
     def _gone(self, exc: BaseException) -> None:
-        self.close()
+        self._close_port()
         raise PortGone(self.url, str(exc)) from exc
 
     def clear_input(self) -> None:
@@ -379,6 +411,26 @@ class Transport:
         except (serial.SerialException, OSError) as exc:
             self._gone(exc)
             return 0
+
+
+def make_exclusive(ser: Any, url: str) -> None:
+    """TIOCEXCL on the port's tty: further opens fail with EBUSY (except for root), so
+    programs that know nothing of our lock -- vendor tools, terminal programs -- cannot
+    open it behind us. The kernel forgets it when the tty's last descriptor closes.
+
+    Not on a pseudo-terminal: the emulator keeps the slave side open, so the flag would
+    outlive a client (even a SIGKILLed one) and lock out every later client; the lock file
+    is the guard there.
+    """
+    fd = getattr(ser, "fd", None)
+    if not isinstance(fd, int) or not hasattr(termios, "TIOCEXCL"):
+        return
+    try:
+        if not os.isatty(fd) or os.ttyname(fd).startswith("/dev/pts/"):
+            return
+        fcntl.ioctl(fd, termios.TIOCEXCL)
+    except OSError as exc:
+        log.debug("%s: TIOCEXCL not set: %s", url, exc)
 
 
 def _port_error(url: str, exc: BaseException) -> PortError:
