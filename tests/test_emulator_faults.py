@@ -209,7 +209,7 @@ def test_link_refuses_to_replace_a_real_file(tmp_path) -> None:
     path = tmp_path / "ttyUSB0"
     path.write_text("not a tty")
     bus = EmulatedBus("dynamixel2", [(1, "XL430-W250")], link=path)
-    with pytest.raises(FileExistsError, match="not a symlink"):
+    with pytest.raises(FileExistsError, match=r"exists \(a file\)"):
         bus.start()
     bus.stop()
     assert path.read_text() == "not a tty"

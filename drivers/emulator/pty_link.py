@@ -9,6 +9,14 @@ the line discipline passes every byte untouched even before a client configures 
 reads and writes fail with EIO exactly like a vanished USB device, and the ``link`` symlink
 disappears the way /dev/ttyUSB0 does. ``plug()`` makes a fresh pty and points the same link
 at it.
+
+The link is made only where nothing is: a path that exists -- a ``/dev/serial/by-id`` name
+of a real adapter, another emulator's link, a file -- is refused and left alone. The one
+exception is a dangling link into ``/dev/pts`` (an emulator that was killed left it; its pty
+is gone). Only the link this object made is removed, checked by its inode and its target.
+
+The emulator takes no port lock (:mod:`servoflow.drivers.portlock`): it is the adapter, not
+a client, and its clients lock the port among themselves.
 """
 from __future__ import annotations
 
@@ -31,7 +39,7 @@ _OSPEED_INDEX = 10
 
 
 class LinkInUse(FileExistsError):
-    """The link path exists and is not a symlink we may replace."""
+    """Something exists at the link path; the emulator does not replace it."""
 
 
 class PtyLink:
@@ -42,6 +50,7 @@ class PtyLink:
         self.master_fd: int | None = None
         self._slave_fd: int | None = None
         self.slave_path: str | None = None
+        self._made: tuple[int, int] | None = None   # (st_dev, st_ino) of the link we made
 
     @property
     def is_open(self) -> bool:
@@ -59,26 +68,41 @@ class PtyLink:
     def open(self) -> None:
         if self.is_open:
             return
-        if self.link is not None and (self.link.exists() or self.link.is_symlink()) and not self.link.is_symlink():
-            raise LinkInUse(f"{self.link}: exists and is not a symlink; refusing to replace it")
+        if self.link is not None:
+            _clear_dead_link(self.link)
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)
         self.master_fd, self._slave_fd = master, slave
         self.slave_path = os.ttyname(slave)
         if self.link is not None:
-            self.link.parent.mkdir(parents=True, exist_ok=True)
-            # Atomic replace, so a client polling for the link never sees a missing path
-            # during a replug.
-            tmp = self.link.with_name(f".{self.link.name}.{os.getpid()}.tmp")
-            if tmp.is_symlink():
-                tmp.unlink()
-            os.symlink(self.slave_path, tmp)
-            os.replace(tmp, self.link)
+            try:
+                self.link.parent.mkdir(parents=True, exist_ok=True)
+                os.symlink(self.slave_path, self.link)   # fails if anything is there by now
+                st = os.lstat(self.link)
+            except FileExistsError:
+                self._close_pty()
+                raise LinkInUse(_in_use(self.link)) from None
+            except OSError:
+                self._close_pty()
+                raise
+            self._made = (st.st_dev, st.st_ino)
         log.debug("pty %s open%s", self.slave_path, f" as {self.link}" if self.link else "")
 
     def close(self) -> None:
-        """Close the pty (clients see a hangup) and remove our link."""
+        """Close the pty (clients see a hangup) and remove our link, if it is still ours."""
+        self._close_pty()
+        made, self._made = self._made, None
+        if self.link is None or made is None:
+            return
+        try:
+            st = os.lstat(self.link)
+            if (st.st_dev, st.st_ino) == made and os.readlink(self.link) == self.slave_path:
+                self.link.unlink()
+        except OSError:
+            pass
+
+    def _close_pty(self) -> None:
         for fd in (self.master_fd, self._slave_fd):
             if fd is not None:
                 try:
@@ -86,12 +110,6 @@ class PtyLink:
                 except OSError:
                     pass
         self.master_fd = self._slave_fd = None
-        if self.link is not None and self.link.is_symlink():
-            try:
-                if os.readlink(self.link) == self.slave_path:
-                    self.link.unlink()
-            except OSError:
-                pass
 
     def requested_baud(self) -> int | None:
         """The output speed the client configured on the slave, None if unreadable."""
@@ -107,6 +125,35 @@ class PtyLink:
                 return None
             return _BAUD_CONSTANTS.get(speed)
         return int(buf[_OSPEED_INDEX])
+
+
+def _clear_dead_link(link: Path) -> None:
+    """Refuse an existing ``link`` (LinkInUse), except a dangling one into /dev/pts, which is
+    removed: a killed emulator's, whose pty no longer exists."""
+    if not link.is_symlink():
+        if link.exists():
+            raise LinkInUse(_in_use(link))
+        return
+    try:
+        target = os.readlink(link)
+    except OSError:
+        return
+    if not target.startswith("/dev/pts/") or os.path.exists(link):
+        raise LinkInUse(_in_use(link))
+    log.info("%s: removing a dead emulator link (to %s, which is gone)", link, target)
+    try:
+        link.unlink()
+    except FileNotFoundError:
+        pass
+
+
+def _in_use(link: Path) -> str:
+    try:
+        what = f"a link to {os.readlink(link)}" if link.is_symlink() else "a file"
+    except OSError:
+        what = "something"
+    return (f"{link} exists ({what}); the emulator makes its link only where nothing is and "
+            "leaves this one alone: stop whatever made it, or put the emulator's links elsewhere")
 
 
 # Fallback for kernels without termios2: classic Bxxx constants to rates.
