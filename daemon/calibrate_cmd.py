@@ -16,7 +16,8 @@ Angles are shown with the config's current offset. A joint's offset is measured 
 servo side (angle 0 = centre tick + offset), so a new centre gives the same offset whether
 or not the joint is inverted. The daemon must not be running (it owns the port and holds
 the torque): when its control socket answers, calibrate refuses; a stale socket file left by
-a crashed daemon does not count.
+a crashed daemon does not count. A daemon on another socket is found by its port lock: the
+port cannot be opened (exit 2), and the message names the daemon's pid and command.
 """
 from __future__ import annotations
 

@@ -62,8 +62,9 @@ class PortClaim:
     bring-up commands point at the daemon's own commands). ``owner_pid``: a process that
     holds the lock on this one's behalf (a daemon for its bus worker processes); a lock held
     by it is accepted. ``tty_exclusive``: also set TIOCEXCL on a serial tty, so programs that
-    do not look at the lock (vendor tools, terminal programs) cannot open it either -- off in
-    a daemon whose bus worker processes open the port after it (see Transport).
+    do not look at the lock (vendor tools, terminal programs) cannot open it either; a daemon
+    turns it off on its own connection to a port whose bus worker process opens another one
+    after it (the worker sets it instead).
     """
 
     role: str = ""

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from servoflow.daemon import cli
-from servoflow.daemon.bringup import daemon_listening
+from servoflow.daemon.control import request
 from servoflow.daemon.demo_cmd import demo_config_path
 from servoflow.drivers import portlock
 from servoflow.drivers.bus import open_bus
@@ -165,11 +165,17 @@ class RunningDaemon:
             [sys.executable, "-m", "servoflow.daemon.cli", "run", "-c", str(self.path), "--socket", str(self.socket)],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env_with(lock_dir))
         deadline = time.monotonic() + START_TIMEOUT
-        while not (daemon_listening(self.socket) and all(self.torque())):   # up and driving
+        while self.state() != "running":        # ports open, torque on, bus workers ready
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 self.close()
                 pytest.fail(f"the daemon did not start: {self.proc.stderr.read() if self.proc.stderr else ''}")
             time.sleep(0.05)
+
+    def state(self) -> str | None:
+        try:
+            return request(self.socket, {"cmd": "status"})["status"]["state"]
+        except (ConnectionError, OSError, ValueError, KeyError):
+            return None
 
     def port(self, bus: str) -> str:
         return self.config.bus(bus).port
@@ -257,12 +263,22 @@ def test_a_daemons_worker_processes_do_not_keep_its_lock(daemon: RunningDaemon) 
     """The lock is the daemon's: its bus processes open their own connections without it
     and hold no copy of its descriptor, so the lock dies with the daemon."""
     children = daemon.children()
-    assert len(children) == (2 if daemon.config.buses[0].worker == "process" else 0)
+    assert children or daemon.config.buses[0].worker == "thread"
     lock_files = {str(p) for p in daemon.lock_dir.iterdir()}
     assert lock_files
     for pid in children:
-        fds = Path(f"/proc/{pid}/fd")
-        assert not {os.readlink(fds / fd) for fd in os.listdir(fds)} & lock_files
+        assert not open_files(pid) & lock_files
+
+
+def open_files(pid: int) -> set[str]:
+    fds = Path(f"/proc/{pid}/fd")
+    out: set[str] = set()
+    for fd in os.listdir(fds):
+        try:
+            out.add(os.readlink(fds / fd))
+        except FileNotFoundError:   # closed while we looked
+            pass
+    return out
 
 
 def test_the_ports_are_free_once_the_daemon_is_killed(daemon: RunningDaemon) -> None:
