@@ -98,10 +98,12 @@ def test_local_ports_use_the_fd_path_and_urls_keep_pyserial() -> None:
         local.open()
         try:
             assert local._fd is not None  # noqa: SLF001 (the path chosen is the point)
-            spy.open()
+        finally:
+            local.close()       # one owner per port: the second transport opens after it
+        spy.open()
+        try:
             assert spy._fd is None  # noqa: SLF001 (spy:// logs inside pyserial's read/write)
         finally:
-            local.close()
             spy.close()
 
 
