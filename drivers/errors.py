@@ -15,6 +15,7 @@ from collections.abc import Iterable
 from servoflow.drivers.tables import RegisterValueError, UnknownModel, UnknownRegister
 
 __all__ = [
+    "ServoflowError",
     "BusClosed", "BusError", "BusTimeout", "CorruptReply", "EepromLocked", "InvalidId", "NotSupported",
     "PortError", "PortGone", "PortInUse", "PortNotFound", "PortPermissionDenied", "ReadOnlyRegister",
     "RegisterValueError", "ServoCommandError", "ServoError", "ServoHardwareError",
@@ -22,7 +23,13 @@ __all__ = [
 ]
 
 
-class BusError(Exception):
+class ServoflowError(Exception):
+    """The root of every error servoflow raises on purpose (bus, config, input, control,
+    bring-up): one ``except`` catches them all, and the CLI maps its branches to exit codes.
+    It lives in the lowest layer so that every package can derive from it."""
+
+
+class BusError(ServoflowError):
     """Base class of everything a bus raises."""
 
 
