@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import gc
+import os
+from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -23,3 +26,19 @@ def _short_gc_pauses() -> None:
     heap when it stops; the next test's collection is then a full one, outside any test.)"""
     gc.collect()
     gc.freeze()
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _own_port_locks(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """Port locks of this test session in a folder of its own (inherited by the daemons and
+    emulators the tests start as processes): pseudo-terminal names are reused by the
+    kernel, so a lock in the shared /run/lock held by another program on this machine --
+    another test run, a developer's emulator -- could otherwise refuse a test's port."""
+    folder = tmp_path_factory.mktemp("port-locks")
+    old = os.environ.get("SERVOFLOW_LOCK_DIR")
+    os.environ["SERVOFLOW_LOCK_DIR"] = str(folder)
+    yield folder
+    if old is None:
+        os.environ.pop("SERVOFLOW_LOCK_DIR", None)
+    else:
+        os.environ["SERVOFLOW_LOCK_DIR"] = old

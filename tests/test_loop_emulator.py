@@ -177,6 +177,9 @@ def test_bad_message_corpus_leaves_the_loop_running(robot: Robot) -> None:
     assert robot.input_counts("tcp")["rejected"] - before_tcp == len(lines)
     # nothing of it reached a servo, and the loop kept ticking at its rate meanwhile
     time.sleep(0.5)
+    # the achieved rate is measured over whole seconds (0 until the first one has passed:
+    # run alone, this test can get here within a second of the daemon's start)
+    wait_for(lambda: robot.status()["loop"]["achieved_hz"] > 0.0, 3.0, lambda: "a measured loop rate")
     loop_after = robot.status()["loop"]
     assert loop_after["ticks"] > loop_before["ticks"]
     assert loop_after["achieved_hz"] == pytest.approx(robot.config.daemon.rate_hz, rel=0.1)
