@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from servoflow.drivers.bus import Bus, open_bus
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 
 BAUD = 1_000_000
 BYTE_S = 10.0 / BAUD

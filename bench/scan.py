@@ -20,9 +20,9 @@ import time
 from collections.abc import Callable
 
 from servoflow.daemon.cli import build_parser
-from servoflow.drivers import scan_cmd
+from servoflow.daemon import scan_cmd
 from servoflow.drivers.bus import open_bus
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 
 
 def full_range_scs() -> None:

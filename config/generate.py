@@ -21,7 +21,7 @@ import tomlkit
 
 from servoflow.config.loader import parse_config
 from servoflow.config.schema import DEFAULT_CONTROL_SOCKET
-from servoflow.drivers.tables import Model
+from servoflow.drivers.control_table import Model
 from servoflow.drivers.units import JointUnits
 
 #: Follower defaults for a robot nobody has tuned yet: calm, no overshoot, no lead.

@@ -22,7 +22,7 @@ from typing import Any
 
 from servoflow.config import schema as s
 from servoflow.config.schema import RobotConfig
-from servoflow.drivers import tables
+from servoflow.drivers import control_table as tables
 from servoflow.drivers.units import JointUnits
 
 # The follower's integrators (servoflow.daemon.follower.SecondOrderFollower.INTEGRATORS);

@@ -20,7 +20,7 @@ import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from servoflow.drivers.tables import FAMILIES as PROTOCOLS
+from servoflow.drivers.control_table import FAMILIES as PROTOCOLS
 
 UNITS: tuple[str, ...] = ("deg", "rad")
 INPUT_TYPES: tuple[str, ...] = ("udp", "tcp", "unix", "osc", "serial")

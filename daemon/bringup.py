@@ -40,7 +40,7 @@ from servoflow.drivers.errors import (
     PortNotFound,
     PortPermissionDenied,
 )
-from servoflow.drivers.scan_cmd import Found, ProgressBar, bauds_for, scan_port
+from servoflow.daemon.scan_cmd import Found, ProgressBar, bauds_for, scan_port
 
 #: Return Delay Time register unit on every supported family (Dynamixel and Feetech): 2 us.
 RETURN_DELAY_UNIT_US = 2

@@ -48,7 +48,7 @@ from servoflow.daemon.bringup import (
 )
 from servoflow.drivers.bus import Bus
 from servoflow.drivers.errors import BusError, BusTimeout, CorruptReply, PortGone
-from servoflow.drivers.tables import Model
+from servoflow.drivers.control_table import Model
 from servoflow.drivers.units import JointUnits
 
 #: Default distance kept from the ends of the range seen, in degrees.

@@ -136,7 +136,7 @@ def serve_emulator(config: Any, ready: Any, stop: Any, failed: Any) -> None:
     figures in the status view look worse than on a robot."""
     import signal
 
-    from servoflow.drivers.emulator import EmulatedRobot
+    from servoflow.drivers.sim.emulator import EmulatedRobot
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the parent decides when to stop
     try:

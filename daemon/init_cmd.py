@@ -28,8 +28,8 @@ from servoflow.daemon.bringup import (
     open_checked,
 )
 from servoflow.drivers.errors import BusError
-from servoflow.drivers.scan_cmd import SCAN_ORDER, Found, baud_arg, format_table
-from servoflow.drivers.tables import FAMILIES
+from servoflow.daemon.scan_cmd import SCAN_ORDER, Found, baud_arg, format_table
+from servoflow.drivers.control_table import FAMILIES
 
 DEFAULT_BAUD = "1000000"
 

@@ -268,7 +268,7 @@ class ControlLoop:
     def _joint_units(self, joint: JointConfig, bus: Any) -> Any:
         if joint.name in self._units:
             return self._units[joint.name]
-        from servoflow.drivers.tables import get_model
+        from servoflow.drivers.control_table import get_model
         from servoflow.drivers.units import JointUnits
 
         if joint.model is not None:

@@ -23,7 +23,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from servoflow.config.schema import RobotConfig
-from servoflow.drivers.portlock import PortClaim
+from servoflow.drivers.protocols.portlock import PortClaim
 
 from .bus_process import BusSpec
 from .clock import Clock, RealClock

@@ -39,8 +39,8 @@ from servoflow.daemon.bringup import (
 )
 from servoflow.drivers.bus import Bus
 from servoflow.drivers.errors import BusError
-from servoflow.drivers.scan_cmd import Found, baud_arg
-from servoflow.drivers.tables import FAMILIES, Model, get_family
+from servoflow.daemon.scan_cmd import Found, baud_arg
+from servoflow.drivers.control_table import FAMILIES, Model, get_family
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

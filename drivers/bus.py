@@ -1,7 +1,7 @@
 """The bus interface: one class per protocol family behind the same public methods.
 
 In the python-can style, the public methods of :class:`Bus` do the generic work -- id and
-value validation, register lookup and encoding (from ``servoflow.drivers.tables``), the
+value validation, register lookup and encoding (from ``servoflow.drivers.control_table``), the
 per-bus lock, retries, statistics, decoding status errors into typed exceptions -- and each
 driver fills a few small hooks that move raw bytes (``_ping``, ``_read``, ``_write``,
 ``_sync_read``, ``_sync_write``, ...). Values at this level are raw servo units (ticks,
@@ -50,8 +50,8 @@ from servoflow.drivers.errors import (
     UnknownModel,
     ValueOutOfRange,
 )
-from servoflow.drivers.status import status_exception
-from servoflow.drivers.tables import (
+from servoflow.drivers.wire.status_errors import status_exception
+from servoflow.drivers.control_table import (
     Family,
     Model,
     Register,
@@ -933,19 +933,19 @@ def eeprom_rule(protocol: str) -> str:
 def bus_class(protocol: str) -> type[Bus]:
     """The driver class of a protocol family (imported on first use)."""
     if protocol == "dynamixel2":
-        from servoflow.drivers.dynamixel2 import Dynamixel2Bus
+        from servoflow.drivers.protocols.dynamixel2 import Dynamixel2Bus
 
         return Dynamixel2Bus
     if protocol == "dynamixel1":
-        from servoflow.drivers.dynamixel1 import Dynamixel1Bus
+        from servoflow.drivers.protocols.dynamixel1 import Dynamixel1Bus
 
         return Dynamixel1Bus
     if protocol == "feetech-sts":
-        from servoflow.drivers.feetech import FeetechSTSBus
+        from servoflow.drivers.protocols.feetech import FeetechSTSBus
 
         return FeetechSTSBus
     if protocol == "feetech-scs":
-        from servoflow.drivers.feetech import FeetechSCSBus
+        from servoflow.drivers.protocols.feetech import FeetechSCSBus
 
         return FeetechSCSBus
     raise ValueError(

@@ -12,7 +12,7 @@ from collections.abc import Iterable
 # Lookup failures are raised by the tables themselves; re-exported so callers catch them
 # from one place. They are LookupErrors, not BusErrors: a wrong name is a programming or
 # configuration error, not a bus condition.
-from servoflow.drivers.tables import RegisterValueError, UnknownModel, UnknownRegister
+from servoflow.drivers.control_table import RegisterValueError, UnknownModel, UnknownRegister
 
 __all__ = [
     "ServoflowError",
@@ -56,7 +56,7 @@ class PortPermissionDenied(PortError):
 
 
 class PortInUse(PortError):
-    """Another process holds the port's lock (see :mod:`servoflow.drivers.portlock`).
+    """Another process holds the port's lock (see :mod:`servoflow.drivers.protocols.portlock`).
 
     ``pid`` and ``command`` name the holder (None / "" when it could not be read), ``role``
     is what it said it is (``"daemon"`` for a servoflow daemon)."""

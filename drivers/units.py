@@ -9,14 +9,14 @@ the joint reads 0), so calibrating it does not depend on ``invert``:
     ticks = centre + (offset + s * angle) * ticks_per_unit,   s = -1 if invert else 1
 
 Feetech sign-magnitude registers are a byte-level matter handled by the register codecs in
-``servoflow.drivers.tables``; positions reach this class as plain integers.
+``servoflow.drivers.control_table``; positions reach this class as plain integers.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
 
-from servoflow.drivers.tables import Model
+from servoflow.drivers.control_table import Model
 
 UNITS = ("deg", "rad")
 

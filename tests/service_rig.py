@@ -20,7 +20,7 @@ from servoflow.daemon.clock import Jitter, SimClock
 from servoflow.daemon.loop import ControlLoop
 from servoflow.daemon.safety import SafetySupervisor
 from servoflow.daemon.targets import TargetInbox, TargetMessage, TargetSchema
-from servoflow.drivers.mock import MockBus
+from servoflow.drivers.sim.mock import MockBus
 
 MODEL = "XL430-W250"
 

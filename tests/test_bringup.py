@@ -23,11 +23,11 @@ from servoflow.daemon.bringup import (
     verify,
     write_eeprom,
 )
-from servoflow.drivers import wire_dxl1, wire_dxl2
-from servoflow.drivers.emulator import EmulatedBus
-from servoflow.drivers.tables import get_model
-from servoflow.drivers.wire import PacketParser
-from servoflow.drivers.wire_packets import Instruction
+from servoflow.drivers.wire import wire_dxl1, wire_dxl2
+from servoflow.drivers.sim.emulator import EmulatedBus
+from servoflow.drivers.control_table import get_model
+from servoflow.drivers.wire.codec import PacketParser
+from servoflow.drivers.wire.wire_packets import Instruction
 
 WRITE = 0x03
 

@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from servoflow.drivers.bus import Bus, open_bus
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 from servoflow.drivers.errors import (
     BusClosed,
     BusTimeout,
@@ -23,7 +23,7 @@ from servoflow.drivers.errors import (
     UnknownRegister,
     ValueOutOfRange,
 )
-from servoflow.drivers.mock import MockBus
+from servoflow.drivers.sim.mock import MockBus
 
 SERVOS: dict[str, dict[int, str]] = {
     "mock": {1: "XL430-W250", 2: "XM430-W350", 3: "XM430-W210"},
@@ -365,7 +365,7 @@ def test_spy_url_traces_the_single_sync_write(tmp_path: Any) -> None:
 
 
 def test_half_duplex_echo_is_discarded() -> None:
-    from servoflow.drivers.transport import Transport
+    from servoflow.drivers.protocols.transport import Transport
 
     t = Transport("loop://", 1_000_000, echo=True)
     t.open()

@@ -33,7 +33,7 @@ from servoflow.daemon.control import request
 from servoflow.daemon.demo_cmd import demo_config_path
 from servoflow.daemon.loop import uses_process
 from servoflow.daemon.runtime import Daemon
-from servoflow.drivers.emulator import EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedRobot
 from servoflow.drivers.errors import BusTimeout, ServoHardwareError
 from servoflow.drivers.units import JointUnits
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from servoflow.daemon.bus_worker import BusWorker
-from servoflow.drivers.mock import MockBus
+from servoflow.drivers.sim.mock import MockBus
 
 
 def test_faulted_servo_keeps_reporting_temperature_and_voltage() -> None:

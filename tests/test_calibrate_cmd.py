@@ -12,8 +12,8 @@ import pytest
 from servoflow.config import load_config
 from servoflow.daemon import cli
 from servoflow.daemon.calibrate_cmd import Session, Track
-from servoflow.drivers.emulator import EmulatedBus
-from servoflow.drivers.tables import get_model
+from servoflow.drivers.sim.emulator import EmulatedBus
+from servoflow.drivers.control_table import get_model
 from servoflow.drivers.units import JointUnits
 
 Step = Callable[[], None] | str

@@ -267,7 +267,7 @@ def test_daemon_status_and_set_over_the_socket(tmp_path: Path) -> None:
     from servoflow.config.schema import BusConfig, DaemonConfig, InputConfig, JointConfig, RobotConfig
     from servoflow.daemon.runtime import Daemon
     from servoflow.daemon.status_cmd import render_status
-    from servoflow.drivers.mock import MockBus
+    from servoflow.drivers.sim.mock import MockBus
 
     cfg = RobotConfig(
         daemon=DaemonConfig(rate_hz=200.0, control_socket=str(tmp_path / "ctl.sock")),

@@ -10,9 +10,9 @@ import pytest
 
 from servoflow.drivers.bus import _SRL_PROBES
 from servoflow.drivers.bus import eeprom_rule, open_bus
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 from servoflow.drivers.errors import EepromLocked, NotSupported
-from servoflow.drivers.wire import PacketParser
+from servoflow.drivers.wire.codec import PacketParser
 
 MARGIN_S = 0.1
 

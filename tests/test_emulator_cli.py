@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import dynamixel_sdk as dxl
 import pytest
 
-from servoflow.drivers.emulator import EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedRobot
 
 
 def patient_port(path: str) -> dxl.PortHandler:
@@ -138,8 +138,8 @@ def test_sim_run_stops_when_a_signal_comes_while_the_buses_start(tmp_path: Path,
     """In-process: SIGTERM during the first bus's start; the second is never started and
     the first one's link is removed."""
     from servoflow.daemon.cli import build_parser
-    from servoflow.drivers import sim_cmd
-    from servoflow.drivers.emulator import EmulatedBus
+    from servoflow.daemon import sim_cmd
+    from servoflow.drivers.sim.emulator import EmulatedBus
 
     config = tmp_path / "robot.toml"
     source = Path(__file__).resolve().parents[1] / "config" / "arm-dynamixel.toml"

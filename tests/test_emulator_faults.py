@@ -12,9 +12,9 @@ import scservo_sdk as scs
 import scservo_sdk.scservo_def as scs_def
 import serial
 
-from servoflow.drivers import wire_dxl2
-from servoflow.drivers.emulator import EmulatedBus, FaultConfig
-from servoflow.drivers.tables import UnknownModel, get_model
+from servoflow.drivers.wire import wire_dxl2
+from servoflow.drivers.sim.emulator import EmulatedBus, FaultConfig
+from servoflow.drivers.control_table import UnknownModel, get_model
 
 
 SDK_TIMEOUT_MS = 250

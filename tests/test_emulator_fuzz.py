@@ -8,11 +8,11 @@ from __future__ import annotations
 from hypothesis import given
 from hypothesis import strategies as st
 
-from servoflow.drivers import wire_dxl1, wire_dxl2
-from servoflow.drivers.emulator.firmware import firmware_for
-from servoflow.drivers.emulator.servo import EmulatedServo
-from servoflow.drivers.tables import get_model
-from servoflow.drivers.wire import PacketParser
+from servoflow.drivers.wire import wire_dxl1, wire_dxl2
+from servoflow.drivers.sim.emulator.firmware import firmware_for
+from servoflow.drivers.sim.emulator.servo import EmulatedServo
+from servoflow.drivers.control_table import get_model
+from servoflow.drivers.wire.codec import PacketParser
 
 BUSES = {
     "dynamixel2": ["XL430-W250", "XM430-W350", "XL330-M288", "MX-28"],

@@ -16,7 +16,7 @@ from servoflow.config.loader import load_config
 from servoflow.daemon import cli
 from servoflow.daemon.demo_cmd import demo_config_path
 from servoflow.drivers.bus import open_bus
-from servoflow.drivers.emulator import EmulatedBus, EmulatedRobot, LinkInUse
+from servoflow.drivers.sim.emulator import EmulatedBus, EmulatedRobot, LinkInUse
 
 
 def demo_copy(tmp: Path, head_port: Path | None = None) -> Path:

@@ -15,10 +15,10 @@ import pytest
 import scservo_sdk as scs
 import scservo_sdk.scservo_def as scs_def
 
-from servoflow.drivers import wire_dxl2
-from servoflow.drivers.emulator import EmulatedBus
-from servoflow.drivers.motion import ServoMotion
-from servoflow.drivers.tables import get_model
+from servoflow.drivers.wire import wire_dxl2
+from servoflow.drivers.sim.emulator import EmulatedBus
+from servoflow.drivers.sim.motion import ServoMotion
+from servoflow.drivers.control_table import get_model
 
 
 class FakeClock:

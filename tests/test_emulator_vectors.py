@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import pytest
 import serial
 
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 
 
 def h(text: str) -> bytes:

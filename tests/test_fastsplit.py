@@ -7,11 +7,11 @@ import time
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servoflow.drivers import wire_dxl1, wire_dxl2
+from servoflow.drivers.wire import wire_dxl1, wire_dxl2
 from servoflow.drivers.bus import open_bus
-from servoflow.drivers.emulator import EmulatedBus
-from servoflow.drivers.fastsplit import FastBurst, P1Burst, P2Burst
-from servoflow.drivers.transport import Transport
+from servoflow.drivers.sim.emulator import EmulatedBus
+from servoflow.drivers.wire.fastsplit import FastBurst, P1Burst, P2Burst
+from servoflow.drivers.protocols.transport import Transport
 
 SIZES = st.sampled_from((1, 2, 4))
 

@@ -24,7 +24,7 @@ from servoflow.daemon.bus_process import BusSpec, ProcessBusWorker
 from servoflow.daemon.control import DaemonNotRunning, request
 from servoflow.daemon.demo_cmd import EmulatorProcess, demo_config_path
 from servoflow.daemon.forkserver import ForkServer, ForkServerError
-from servoflow.drivers.emulator import EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedRobot
 
 SERVOFLOW = str(Path(sys.executable).with_name("servoflow"))
 

@@ -10,9 +10,9 @@ from servoflow.config import load_config
 from servoflow.daemon import cli
 from servoflow.daemon.init_cmd import one_bus
 from servoflow.drivers.bus import PingInfo
-from servoflow.drivers.emulator import EmulatedBus
-from servoflow.drivers.scan_cmd import Found
-from servoflow.drivers.tables import get_model
+from servoflow.drivers.sim.emulator import EmulatedBus
+from servoflow.daemon.scan_cmd import Found
+from servoflow.drivers.control_table import get_model
 
 
 def init(*argv: str) -> tuple[int, str, str]:

@@ -21,7 +21,7 @@ from servoflow.daemon.loop import ControlLoop
 from servoflow.daemon.safety import SafetySupervisor
 from servoflow.daemon.targets import TargetInbox, TargetMessage, TargetSchema
 from servoflow.drivers.bus import open_bus
-from servoflow.drivers.emulator import EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedRobot
 
 MODEL = "XL430-W250"
 APPROACH = 50.0           # deg/s

@@ -26,7 +26,7 @@ from servoflow.daemon.demo_cmd import demo_config_path
 from servoflow.daemon.orientation import euler_to_quat
 from servoflow.daemon.runtime import Daemon
 from servoflow.daemon.targets import InputError, parse_json_message
-from servoflow.drivers.emulator import EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedRobot
 from servoflow.drivers.units import JointUnits
 
 from service_rig import DaemonThread

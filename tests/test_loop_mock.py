@@ -19,8 +19,8 @@ from servoflow.daemon.gcpolicy import GcPolicy
 from servoflow.daemon.loop import ControlLoop, StartupError
 from servoflow.daemon.orientation import euler_to_quat
 from servoflow.daemon.targets import TargetInbox, TargetMessage, TargetSchema
-from servoflow.drivers.mock import MockBus
-from servoflow.drivers.tables import get_model
+from servoflow.drivers.sim.mock import MockBus
+from servoflow.drivers.control_table import get_model
 from servoflow.drivers.units import JointUnits
 
 MODEL = "XL430-W250"

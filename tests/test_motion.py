@@ -5,8 +5,8 @@ import math
 
 import pytest
 
-from servoflow.drivers.motion import MOTOR_RISE_S, ServoMotion, motion_units
-from servoflow.drivers.tables import get_model
+from servoflow.drivers.sim.motion import MOTOR_RISE_S, ServoMotion, motion_units
+from servoflow.drivers.control_table import get_model
 
 DT = 0.001
 

@@ -202,7 +202,7 @@ def test_degenerate_addresses_do_not_raise(value: str) -> None:
 def test_daemon_reports_to_systemd_and_status(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """In-process daemon on MockBus: READY with a STATUS line, joint states in `status`."""
     from servoflow.daemon.runtime import Daemon
-    from servoflow.drivers.mock import MockBus
+    from servoflow.drivers.sim.mock import MockBus
 
     from service_rig import DaemonThread, config, joint
 

@@ -18,11 +18,11 @@ import pytest
 from servoflow.daemon import cli
 from servoflow.daemon.control import request
 from servoflow.daemon.demo_cmd import demo_config_path
-from servoflow.drivers import portlock
+from servoflow.drivers.protocols import portlock
 from servoflow.drivers.bus import open_bus
-from servoflow.drivers.emulator import EmulatedBus, EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedBus, EmulatedRobot
 from servoflow.drivers.errors import PortGone, PortInUse
-from servoflow.drivers.transport import make_exclusive
+from servoflow.drivers.protocols.transport import make_exclusive
 from servoflow.config.loader import load_config
 
 TIOCGEXCL = 0x80045440      # _IOR('T', 0x40, int): is TIOCEXCL set on this tty

@@ -9,11 +9,11 @@ import pytest
 import serial
 
 from servoflow.daemon.cli import build_parser
-from servoflow.drivers import scan_cmd
+from servoflow.daemon import scan_cmd
 from servoflow.drivers.bus import open_bus
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 from servoflow.drivers.errors import PortPermissionDenied
-from servoflow.drivers.transport import Transport
+from servoflow.drivers.protocols.transport import Transport
 
 
 class Tty(io.StringIO):

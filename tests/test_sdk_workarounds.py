@@ -15,9 +15,9 @@ from dynamixel_sdk import PortHandler, Protocol2PacketHandler
 from scservo_sdk import scservo_def
 
 from servoflow.drivers.bus import open_bus
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 from servoflow.drivers.errors import BusTimeout, PortGone
-from servoflow.drivers.transport import Timing, default_latency_s, ftdi_latency_ms
+from servoflow.drivers.protocols.transport import Timing, default_latency_s, ftdi_latency_ms
 
 MARGIN_S = 0.1
 HOMING = 20  # X series Homing Offset address
@@ -229,7 +229,7 @@ def test_ftdi_latency_timer_is_read_and_warned_about(tmp_path: Path, caplog: pyt
     assert ftdi_latency_ms("/dev/ttyUSB0", tmp_path) == (16, path)
     assert ftdi_latency_ms("spy:///dev/ttyUSB0", tmp_path) == (16, path)
     assert ftdi_latency_ms("socket://host:4000", tmp_path) is None
-    with caplog.at_level(logging.WARNING, logger="servoflow.drivers.transport"):
+    with caplog.at_level(logging.WARNING, logger="servoflow.drivers.protocols.transport"):
         assert default_latency_s("/dev/ttyUSB0", tmp_path) == 0.016
         assert default_latency_s("/dev/ttyUSB1", tmp_path) == 0.001
         assert default_latency_s("/dev/ttyACM0", tmp_path) == 0.001  # no timer: 1 ms assumed

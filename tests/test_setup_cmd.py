@@ -7,7 +7,7 @@ from pathlib import Path
 from test_bringup import assert_lock_sequence, host_writes
 
 from servoflow.daemon import cli
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 
 
 class FakeTerminal(io.StringIO):

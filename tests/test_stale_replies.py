@@ -22,9 +22,9 @@ from typing import Any
 import pytest
 
 from servoflow.drivers.bus import Bus, open_bus
-from servoflow.drivers.emulator import EmulatedBus
+from servoflow.drivers.sim.emulator import EmulatedBus
 from servoflow.drivers.errors import BusTimeout
-from servoflow.drivers.tables import get_model
+from servoflow.drivers.control_table import get_model
 
 def wait_for(predicate: Callable[[], bool], timeout: float = 5.0) -> None:
     end = time.monotonic() + timeout

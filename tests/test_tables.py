@@ -1,4 +1,4 @@
-"""Tests for servoflow.drivers.tables: table sanity, lookups, value codecs."""
+"""Tests for servoflow.drivers.control_table: table sanity, lookups, value codecs."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from servoflow.drivers import tables as t
-from servoflow.drivers.tables import Register
+from servoflow.drivers import control_table as t
+from servoflow.drivers.control_table import Register
 
 CANONICAL = [
     "model_number", "firmware_version", "id", "baud_rate", "return_delay_time",

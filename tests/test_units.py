@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from servoflow.drivers.mock import MockBus
-from servoflow.drivers.tables import get_model
+from servoflow.drivers.sim.mock import MockBus
+from servoflow.drivers.control_table import get_model
 from servoflow.drivers.units import JointUnits
 
 XL430 = get_model("XL430-W250")

@@ -1,4 +1,4 @@
-"""Byte-exact tests of servoflow.drivers.wire against the e-manual / SDK vectors
+"""Byte-exact tests of servoflow.drivers.wire.codec against the e-manual / SDK vectors
 (docs/design/wire-protocols.md, sections 1, 2 and 4), round trips, stuffing and stream resync."""
 
 from __future__ import annotations
@@ -7,8 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servoflow.drivers import tables, wire_dxl1, wire_dxl2
-from servoflow.drivers.wire import (
+from servoflow.drivers import control_table as tables
+from servoflow.drivers.wire import wire_dxl1, wire_dxl2
+from servoflow.drivers.wire.codec import (
     CorruptPacket,
     FastStatus,
     Instruction,

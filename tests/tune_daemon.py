@@ -13,7 +13,7 @@ from servoflow.config.loader import load_config
 from servoflow.daemon.control import request
 from servoflow.daemon.demo_cmd import demo_config_path
 from servoflow.daemon.runtime import Daemon
-from servoflow.drivers.emulator import EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedRobot
 
 from service_rig import DaemonThread
 

@@ -27,7 +27,7 @@ from servoflow.daemon.control import request
 from servoflow.daemon.runtime import Daemon
 from servoflow.daemon.targets import TargetMessage
 from servoflow.drivers.bus import open_bus
-from servoflow.drivers.emulator import EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedRobot
 
 from service_rig import DaemonThread
 

@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 
 from servoflow.config.schema import InputConfig
 from servoflow.daemon.runtime import Daemon
-from servoflow.drivers.mock import MockBus
+from servoflow.drivers.sim.mock import MockBus
 
 from service_rig import DaemonThread, config, joint
 from test_bad_input_corpus import JSON_CORPUS

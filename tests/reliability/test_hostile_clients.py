@@ -22,7 +22,7 @@ from servoflow.config.schema import InputConfig
 from servoflow.daemon.control import request
 from servoflow.daemon.inputs import StreamInput
 from servoflow.daemon.runtime import Daemon
-from servoflow.drivers.mock import MockBus
+from servoflow.drivers.sim.mock import MockBus
 
 from service_rig import DaemonThread, config, joint
 

@@ -18,7 +18,7 @@ import pytest
 
 from servoflow.config.loader import load_config
 from servoflow.daemon.control import DaemonNotRunning, request
-from servoflow.drivers.emulator import EmulatedRobot
+from servoflow.drivers.sim.emulator import EmulatedRobot
 
 SERVOFLOW = str(Path(sys.executable).with_name("servoflow"))
 
@@ -218,7 +218,7 @@ def test_stop_signals_are_counted_not_merged(tmp_path: Path) -> None:
     a SIGHUP during the park does not cut it short; a stop for another reason (a timed run)
     is cut short by the first signal."""
     from servoflow.daemon.runtime import Daemon
-    from servoflow.drivers.mock import MockBus
+    from servoflow.drivers.sim.mock import MockBus
 
     from service_rig import config, joint
 

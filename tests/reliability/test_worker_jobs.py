@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from servoflow.daemon.bus_worker import BusWorker
-from servoflow.drivers.mock import MockBus
+from servoflow.drivers.sim.mock import MockBus
 
 
 def test_goals_posted_during_a_job_supersede_the_ones_taken_before() -> None:

@@ -26,7 +26,7 @@ from typing import TextIO
 
 from servoflow.drivers.bus import PingInfo, bus_class
 from servoflow.drivers.errors import BusError, PortError, PortPermissionDenied
-from servoflow.drivers.tables import FAMILIES, models
+from servoflow.drivers.control_table import FAMILIES, models
 
 DEFAULT_BAUD = 1_000_000
 #: Scan order when no protocol is given: Protocol 2.0 first (its broadcast ping is

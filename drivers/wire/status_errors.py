@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from servoflow.drivers.errors import BusError, ServoCommandError, ServoHardwareError
-from servoflow.drivers.tables import Model, get_family
+from servoflow.drivers.control_table import Model, get_family
 
 P2_ALERT = 0x80
 #: Protocol 1.0 ERR bits that mean "instruction refused": angle limit, range, checksum,

@@ -12,7 +12,7 @@ SDK use (dynamixel-sdk 4.1.0), see :mod:`.sdkbus` for the shared rules:
 * there is no Sync Read, no reboot and no broadcast ping in Protocol 1.0. Present positions
   of MX servos come from one Bulk Read; AX servos (no Bulk Read in their firmware) are read
   one after another.
-* the port is :class:`~servoflow.drivers.sdkport.SdkPort` (blocking reads, real deadlines).
+* the port is :class:`~servoflow.drivers.protocols.sdkport.SdkPort` (blocking reads, real deadlines).
 """
 from __future__ import annotations
 
@@ -22,8 +22,8 @@ from typing import Any
 from dynamixel_sdk import robotis_def as rd
 from dynamixel_sdk.protocol1_packet_handler import Protocol1PacketHandler
 
-from servoflow.drivers import wire_dxl1
-from servoflow.drivers.sdkbus import ResultCodes, SdkFramedBus
+from servoflow.drivers.wire import wire_dxl1
+from servoflow.drivers.protocols.sdkbus import ResultCodes, SdkFramedBus
 
 _CODES = ResultCodes(
     success=rd.COMM_SUCCESS, timeout=rd.COMM_RX_TIMEOUT, corrupt=rd.COMM_RX_CORRUPT,

@@ -4,10 +4,10 @@ The control table is a byte array laid out exactly like the real one (from the m
 register table), so reads and writes of any span behave like the firmware's: a sync read of
 addresses 126..135 returns load, velocity and position in one go. Registers that reflect the
 physical state (present position, velocity, load, voltage, temperature, moving) are refreshed
-from :class:`~servoflow.drivers.motion.ServoMotion` before every read; writes that command it
+from :class:`~servoflow.drivers.sim.motion.ServoMotion` before every read; writes that command it
 (torque, goal, profile, limits, offset) are pushed into it after every write.
 
-Protocol framing lives in :mod:`servoflow.drivers.emulator.firmware`; this module answers
+Protocol framing lives in :mod:`servoflow.drivers.sim.emulator.firmware`; this module answers
 "what would the firmware do with these bytes at this address" with an :class:`Outcome`.
 MockBus uses it directly, so both backends share the same register semantics.
 """
@@ -18,8 +18,8 @@ import logging
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 
-from servoflow.drivers.motion import ServoMotion
-from servoflow.drivers.tables import Family, Model, Register, from_raw, get_family, pack_raw, to_raw, unpack_raw
+from servoflow.drivers.sim.motion import ServoMotion
+from servoflow.drivers.control_table import Family, Model, Register, from_raw, get_family, pack_raw, to_raw, unpack_raw
 
 log = logging.getLogger(__name__)
 

@@ -16,10 +16,10 @@ from typing import Any, TypeVar
 
 from servoflow.drivers.bus import Bus, BusStats
 from servoflow.drivers.errors import BusTimeout, PortGone
-from servoflow.drivers.portlock import PortClaim
-from servoflow.drivers.sdkport import SdkPort
-from servoflow.drivers.tables import Model
-from servoflow.drivers.transport import Timing, Transport, default_latency_s
+from servoflow.drivers.protocols.portlock import PortClaim
+from servoflow.drivers.protocols.sdkport import SdkPort
+from servoflow.drivers.control_table import Model
+from servoflow.drivers.protocols.transport import Timing, Transport, default_latency_s
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -52,7 +52,7 @@ class SerialBus(Bus):
         **kwargs: Any,
     ) -> None:
         """``port_claim``: how the port is locked against other programs (default: this
-        process takes its lock; see :mod:`servoflow.drivers.portlock`)."""
+        process takes its lock; see :mod:`servoflow.drivers.protocols.portlock`)."""
         super().__init__(models=models, retries=retries, raise_on_hardware_error=raise_on_hardware_error, **kwargs)
         self.port = port
         if latency_s is None:

@@ -12,7 +12,7 @@ SDK use (feetech-servo-sdk 1.0.0), see :mod:`.sdkbus` for the shared rules:
   Read instruction -- are framed by :mod:`.wire_dxl1` (byte-identical, checked by tests):
   precompiled per id set instead of the SDK's per-byte Python framing, which was a
   large part of the driver's CPU per tick at 6 servos.
-* the SDK ``PortHandler`` is replaced by :class:`~servoflow.drivers.sdkport.SdkPort`, whose
+* the SDK ``PortHandler`` is replaced by :class:`~servoflow.drivers.protocols.sdkport.SdkPort`, whose
   ``clearPort`` really drops stale input (the SDK's calls ``flush()``, so a late reply was
   taken as the answer to the next request) and whose reads block with real deadlines.
 
@@ -28,8 +28,8 @@ from typing import Any, ClassVar
 from scservo_sdk import scservo_def as sd
 from scservo_sdk.protocol_packet_handler import protocol_packet_handler
 
-from servoflow.drivers import wire_dxl1
-from servoflow.drivers.sdkbus import ResultCodes, SdkFramedBus
+from servoflow.drivers.wire import wire_dxl1
+from servoflow.drivers.protocols.sdkbus import ResultCodes, SdkFramedBus
 
 _CODES = ResultCodes(
     success=sd.COMM_SUCCESS, timeout=sd.COMM_RX_TIMEOUT, corrupt=sd.COMM_RX_CORRUPT,

@@ -22,14 +22,14 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
 
-from servoflow.drivers import wire_dxl2
-from servoflow.drivers.emulator.faults import FaultConfig, FaultCounters, apply_faults
-from servoflow.drivers.emulator.firmware import Firmware, Reply, firmware_for
-from servoflow.drivers.emulator.pty_link import PtyLink
-from servoflow.drivers.emulator.servo import EmulatedServo
-from servoflow.drivers.tables import FAMILIES, Model, get_family, get_model
-from servoflow.drivers.wire import PacketParser
-from servoflow.drivers.wire_packets import CorruptPacket, Instruction, ParseResult
+from servoflow.drivers.wire import wire_dxl2
+from servoflow.drivers.sim.emulator.faults import FaultConfig, FaultCounters, apply_faults
+from servoflow.drivers.sim.emulator.firmware import Firmware, Reply, firmware_for
+from servoflow.drivers.sim.emulator.pty_link import PtyLink
+from servoflow.drivers.sim.emulator.servo import EmulatedServo
+from servoflow.drivers.control_table import FAMILIES, Model, get_family, get_model
+from servoflow.drivers.wire.codec import PacketParser
+from servoflow.drivers.wire.wire_packets import CorruptPacket, Instruction, ParseResult
 
 log = logging.getLogger(__name__)
 

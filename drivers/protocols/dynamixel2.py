@@ -3,11 +3,11 @@
 Which SDK piece is used where, and why (dynamixel-sdk 4.1.0, docs/design/wire-protocols.md, section 5):
 
 * Ping and Reboot go through ``Protocol2PacketHandler.txPacket``/``rxPacket`` on
-  :class:`~servoflow.drivers.sdkport.SdkPort` (not ``txRxPacket``, which takes any reply
+  :class:`~servoflow.drivers.protocols.sdkport.SdkPort` (not ``txRxPacket``, which takes any reply
   of the addressed id, a late one of an earlier request too): payload-free instructions, whose replies
   (model number + firmware, or empty) cannot contain the FF FF FD pattern, so the SDK's
   framing is right for them.
-* Every packet that carries data is framed by our :mod:`servoflow.drivers.wire_dxl2`
+* Every packet that carries data is framed by our :mod:`servoflow.drivers.wire.wire_dxl2`
   codec instead, because the SDK is wrong there:
 
   - TX byte stuffing is never applied (``txPacket`` drops ``addStuffing``'s result), so a
@@ -17,7 +17,7 @@ Which SDK piece is used where, and why (dynamixel-sdk 4.1.0, docs/design/wire-pr
   - ``GroupSyncRead`` aborts the whole group at the first missing servo and throws away
     the later servos' packets and every per-servo ERR byte.
 
-  Replies are found with :class:`servoflow.drivers.wire.PacketParser` (CRC-checked,
+  Replies are found with :class:`servoflow.drivers.wire.codec.PacketParser` (CRC-checked,
   correct de-stuffing), collected per servo until all answered or the group's deadline
   passed: a missing servo is reported missing, the others are this round's data.
 * Optional Fast Sync Read (``fast_sync_read=True``, X firmware v45+/XL330 v46+): one reply
@@ -30,7 +30,7 @@ Which SDK piece is used where, and why (dynamixel-sdk 4.1.0, docs/design/wire-pr
   the whole id range (3 ms per id slot, as the SDK): unlike Feetech, X-series firmware may
   stagger its answer by id, so silence does not end it early.
 * The every-tick packets are precompiled per id set: the goal Sync Write
-  (:class:`~servoflow.drivers.wire_dxl2.SyncWriteEncoder`: CRC of the constant head once,
+  (:class:`~servoflow.drivers.wire.wire_dxl2.SyncWriteEncoder`: CRC of the constant head once,
   stuffing whenever the data needs it), the (Fast) Sync Read instruction (cached bytes) and
   the reply splitter (:mod:`.fastsplit`).
 """
@@ -43,11 +43,11 @@ from typing import Any
 from dynamixel_sdk import robotis_def as rd
 from dynamixel_sdk.protocol2_packet_handler import Protocol2PacketHandler
 
-from servoflow.drivers import wire_dxl2
+from servoflow.drivers.wire import wire_dxl2
 from servoflow.drivers.errors import BusError, CorruptReply, ServoCommandError
-from servoflow.drivers.fastsplit import FastBurst, P2Burst, keep_in_order
-from servoflow.drivers.serialbus import SerialBus
-from servoflow.drivers.wire import CorruptPacket, FastStatus, PacketParser, Status
+from servoflow.drivers.wire.fastsplit import FastBurst, P2Burst, keep_in_order
+from servoflow.drivers.protocols.serialbus import SerialBus
+from servoflow.drivers.wire.codec import CorruptPacket, FastStatus, PacketParser, Status
 
 #: Ping status: header(7) + INST + ERR + model(2) + fw + CRC(2)
 PING_STATUS = wire_dxl2.status_size(3)

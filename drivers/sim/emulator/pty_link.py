@@ -15,7 +15,7 @@ of a real adapter, another emulator's link, a file -- is refused and left alone.
 exception is a dangling link into ``/dev/pts`` (an emulator that was killed left it; its pty
 is gone). Only the link this object made is removed, checked by its inode and its target.
 
-The emulator takes no port lock (:mod:`servoflow.drivers.portlock`): it is the adapter, not
+The emulator takes no port lock (:mod:`servoflow.drivers.protocols.portlock`): it is the adapter, not
 a client, and its clients lock the port among themselves.
 """
 from __future__ import annotations

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 
-from servoflow.drivers.transport import Timing, Transport
+from servoflow.drivers.protocols.transport import Timing, Transport
 
 
 class SdkPort:

@@ -1,8 +1,8 @@
 """MockBus: the bus interface in-process, without bytes, for fast tests of the control loop.
 
-Each servo is an :class:`~servoflow.drivers.emulator.EmulatedServo` -- the same control
+Each servo is an :class:`~servoflow.drivers.sim.emulator.EmulatedServo` -- the same control
 table, register semantics (torque, EEPROM access rules, hardware-error shutdown) and
-:class:`~servoflow.drivers.motion.ServoMotion` physics as the byte-level emulator -- but the
+:class:`~servoflow.drivers.sim.motion.ServoMotion` physics as the byte-level emulator -- but the
 hooks call it directly instead of encoding packets. Everything above the hooks (id and value
 checks, register encoding, status-error decoding, statistics) is the shared :class:`Bus`
 code, so MockBus behaves like the real drivers in all but timing.
@@ -23,10 +23,10 @@ from types import MappingProxyType
 from typing import Any, ClassVar
 
 from servoflow.drivers.bus import Bus
-from servoflow.drivers.emulator.firmware import Firmware, firmware_for
-from servoflow.drivers.emulator.servo import EmulatedServo, Outcome
+from servoflow.drivers.sim.emulator.firmware import Firmware, firmware_for
+from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome
 from servoflow.drivers.errors import BusTimeout, PortGone
-from servoflow.drivers.tables import Model, get_model
+from servoflow.drivers.control_table import Model, get_model
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 ``FF FF ID LEN INST|ERR params ~sum`` (docs/design/wire-protocols.md, sections 2 and 4). The framing is the
 same for both vendors; the instruction sets differ (Feetech has Sync Read 0x82 and its
 own Reset, Protocol 1.0 has Bulk Read 0x92). Multi-byte register *values* are not
-touched here: callers pack them with ``servoflow.drivers.tables`` in the bus's byte order,
+touched here: callers pack them with ``servoflow.drivers.control_table`` in the bus's byte order,
 so an STS and an SCS bus never share any byte-order state.
 """
 

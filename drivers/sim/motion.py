@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from servoflow.drivers.tables import Model
+    from servoflow.drivers.control_table import Model
 
 # Integration step: small enough that a 1 Mbps bus polled at 1 kHz sees smooth motion,
 # large enough that idle catch-up after seconds of silence stays cheap.

@@ -2,8 +2,8 @@
 
 Each handler takes a decoded instruction and the servos that hear it and returns the status
 packets they send, in the order they go on the wire. Timing and faults are the bus's job;
-the control-table rules are :class:`~servoflow.drivers.emulator.servo.EmulatedServo`'s.
-Framing comes from ``servoflow.drivers.wire_dxl2`` / ``wire_dxl1``.
+the control-table rules are :class:`~servoflow.drivers.sim.emulator.servo.EmulatedServo`'s.
+Framing comes from ``servoflow.drivers.wire.wire_dxl2`` / ``wire_dxl1``.
 """
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from servoflow.drivers import wire_dxl1, wire_dxl2
-from servoflow.drivers.emulator.servo import EmulatedServo, Outcome
-from servoflow.drivers.wire_dxl1 import FeetechInst, P1Inst
-from servoflow.drivers.wire_dxl2 import Inst
-from servoflow.drivers.wire_packets import CorruptPacket, Instruction, ParseResult, WireError
+from servoflow.drivers.wire import wire_dxl1, wire_dxl2
+from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome
+from servoflow.drivers.wire.wire_dxl1 import FeetechInst, P1Inst
+from servoflow.drivers.wire.wire_dxl2 import Inst
+from servoflow.drivers.wire.wire_packets import CorruptPacket, Instruction, ParseResult, WireError
 
 BROADCAST_ID = 0xFE
 

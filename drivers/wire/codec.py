@@ -19,7 +19,7 @@ from types import ModuleType
 from typing import Literal
 
 from . import wire_dxl1, wire_dxl2
-from .tables import FAMILIES, ByteOrder, Register, get_family, pack_value
+from servoflow.drivers.control_table import FAMILIES, ByteOrder, Register, get_family, pack_value
 from .wire_packets import (
     CorruptPacket,
     FastEntry,

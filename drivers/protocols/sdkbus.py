@@ -4,7 +4,7 @@
 are the same design (Feetech forked it): ``txPacket``, ``rxPacket``, ``syncWriteTxOnly``,
 ``writeTxOnly`` with integer result codes. Both are correct at the packet level for the
 calls used here, so the Protocol 1.0 and Feetech drivers use them as the base,
-always through :class:`~servoflow.drivers.sdkport.SdkPort` (blocking reads with real
+always through :class:`~servoflow.drivers.protocols.sdkport.SdkPort` (blocking reads with real
 deadlines, a real input clear, a busy flag that cannot stick) and only with raw byte lists:
 
 * ``txRxPacket`` (and ``readTxRx``/``writeTxRx`` on it) is not used either: it takes any
@@ -14,7 +14,7 @@ deadlines, a real input clear, a busy flag that cannot stick) and only with raw 
   ``txPacket`` and takes replies with ``rxPacket`` until one has the addressed id *and*
   the expected parameter length (see ``SerialBus._sdk_exchange``); group reads accept a
   servo's reply only with the requested length and in the instruction's id order
-  (:func:`~servoflow.drivers.fastsplit.keep_in_order`). Discarded replies are counted in
+  (:func:`~servoflow.drivers.wire.fastsplit.keep_in_order`). Discarded replies are counted in
   ``BusStats.stale_replies``;
 * the value helpers (``read2ByteTxRx``, ``write2ByteTxRx``, ``ping``'s model number,
   ``SCS_MAKEWORD``...) are never used: on Feetech they read the module-global ``SCS_END``,
@@ -40,12 +40,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from servoflow.drivers import wire_dxl1
+from servoflow.drivers.wire import wire_dxl1
 from servoflow.drivers.errors import BusError, BusTimeout, CorruptReply, PortGone
-from servoflow.drivers.fastsplit import P1Burst, keep_in_order
-from servoflow.drivers.serialbus import SerialBus
-from servoflow.drivers.tables import models, unpack_raw
-from servoflow.drivers.wire import PacketParser, Status
+from servoflow.drivers.wire.fastsplit import P1Burst, keep_in_order
+from servoflow.drivers.protocols.serialbus import SerialBus
+from servoflow.drivers.control_table import models, unpack_raw
+from servoflow.drivers.wire.codec import PacketParser, Status
 
 #: Instruction codes shared by Protocol 1.0 and Feetech.
 INST_PING = 0x01

@@ -6,10 +6,10 @@ servos would, with a motion model behind every servo and live fault injection.
 """
 from __future__ import annotations
 
-from servoflow.drivers.emulator.bus import EmulatedBus, EmulatedRobot, Traffic, TrafficRecord, bus_summary
-from servoflow.drivers.emulator.faults import FaultConfig, FaultCounters
-from servoflow.drivers.emulator.pty_link import LinkInUse, PtyLink
-from servoflow.drivers.emulator.servo import EmulatedServo, Outcome, RegisterView
+from servoflow.drivers.sim.emulator.bus import EmulatedBus, EmulatedRobot, Traffic, TrafficRecord, bus_summary
+from servoflow.drivers.sim.emulator.faults import FaultConfig, FaultCounters
+from servoflow.drivers.sim.emulator.pty_link import LinkInUse, PtyLink
+from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome, RegisterView
 
 __all__ = [
     "EmulatedBus",

@@ -41,9 +41,9 @@ from typing import Any
 
 import serial
 
-from servoflow.drivers import portlock
+from servoflow.drivers.protocols import portlock
 from servoflow.drivers.errors import PortError, PortGone, PortNotFound, PortPermissionDenied
-from servoflow.drivers.portlock import PortClaim, PortLock
+from servoflow.drivers.protocols.portlock import PortClaim, PortLock
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ line). When the whole expected byte count has arrived (the normal case), one spl
 
 Anything unusual -- a missing or extra byte, a stuffed Protocol 2.0 payload (longer frame),
 a bad checksum, an unexpected id or order -- returns None and the caller falls back to the
-general parser (the SDK's ``rxPacket`` or :class:`servoflow.drivers.wire.PacketParser`), so
+general parser (the SDK's ``rxPacket`` or :class:`servoflow.drivers.wire.codec.PacketParser`), so
 the fast path never decides anything the general one would decide differently.
 """
 from __future__ import annotations
@@ -21,10 +21,10 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from servoflow.drivers.wire_dxl2 import BROADCAST_ID as P2_BROADCAST
-from servoflow.drivers.wire_dxl2 import HEADER as P2_HEADER
-from servoflow.drivers.wire_dxl2 import STATUS as P2_STATUS
-from servoflow.drivers.wire_dxl2 import TABLE16, crc16
+from servoflow.drivers.wire.wire_dxl2 import BROADCAST_ID as P2_BROADCAST
+from servoflow.drivers.wire.wire_dxl2 import HEADER as P2_HEADER
+from servoflow.drivers.wire.wire_dxl2 import STATUS as P2_STATUS
+from servoflow.drivers.wire.wire_dxl2 import TABLE16, crc16
 
 Replies = tuple[dict[int, bytes], dict[int, int]]  # ({id: data}, {id: ERR byte}), as _sync_read returns
 

@@ -20,8 +20,8 @@ import sys
 from pathlib import Path
 from types import FrameType
 
-from servoflow.drivers.emulator import EmulatedBus, EmulatedRobot, LinkInUse, bus_summary
-from servoflow.drivers.tables import FAMILIES, TableError
+from servoflow.drivers.sim.emulator import EmulatedBus, EmulatedRobot, LinkInUse, bus_summary
+from servoflow.drivers.control_table import FAMILIES, TableError
 
 log = logging.getLogger(__name__)
 

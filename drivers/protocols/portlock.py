@@ -1,6 +1,6 @@
 """One owner per serial port: an advisory lock per device, with who holds it.
 
-:class:`~servoflow.drivers.transport.Transport` takes the lock before it opens a local port
+:class:`~servoflow.drivers.protocols.transport.Transport` takes the lock before it opens a local port
 (every bus opens its port there, so no command can forget it) and keeps it until the bus is
 closed for good -- across an unplug and the reopens after it, so a second program cannot
 slip in while the daemon waits for the adapter to come back.

@@ -74,7 +74,7 @@ class FastStatus:
     """A Protocol 2.0 Fast Sync/Bulk Read reply (ID 0xFE, never stuffed).
 
     Its split into devices depends on the requested lengths, so it is kept whole;
-    ``servoflow.drivers.wire_dxl2.split_fast_status`` checks every per-device CRC.
+    ``servoflow.drivers.wire.wire_dxl2.split_fast_status`` checks every per-device CRC.
     """
 
     frame: bytes

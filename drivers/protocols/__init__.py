@@ -1,0 +1,1 @@
+"""One bus driver per protocol family (on the vendor SDKs) and the serial port under them."""
