@@ -40,7 +40,9 @@ from servoflow.drivers.errors import (
     PortNotFound,
     PortPermissionDenied,
 )
-from servoflow.daemon.scan_cmd import Found, ProgressBar, bauds_for, scan_port
+from servoflow.drivers.scan import Found, bauds_for, scan_port
+
+from .progress_bar import ProgressBar
 
 #: Return Delay Time register unit on every supported family (Dynamixel and Feetech): 2 us.
 RETURN_DELAY_UNIT_US = 2

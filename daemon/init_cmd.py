@@ -28,7 +28,8 @@ from servoflow.daemon.bringup import (
     open_checked,
 )
 from servoflow.drivers.errors import BusError
-from servoflow.daemon.scan_cmd import SCAN_ORDER, Found, baud_arg, format_table
+from servoflow.drivers.scan import SCAN_ORDER, Found
+from servoflow.daemon.scan_cmd import baud_arg, format_table
 from servoflow.drivers.control_table import FAMILIES
 
 DEFAULT_BAUD = "1000000"

@@ -39,7 +39,8 @@ from servoflow.daemon.bringup import (
 )
 from servoflow.drivers.bus import Bus
 from servoflow.drivers.errors import BusError
-from servoflow.daemon.scan_cmd import Found, baud_arg
+from servoflow.drivers.scan import Found
+from servoflow.daemon.scan_cmd import baud_arg
 from servoflow.drivers.control_table import FAMILIES, Model, get_family
 
 

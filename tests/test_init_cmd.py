@@ -11,7 +11,7 @@ from servoflow.daemon import cli
 from servoflow.daemon.init_cmd import one_bus
 from servoflow.drivers.bus import PingInfo
 from servoflow.drivers.sim.emulator import EmulatedBus
-from servoflow.daemon.scan_cmd import Found
+from servoflow.drivers.scan import Found
 from servoflow.drivers.control_table import get_model
 
 

@@ -14,6 +14,7 @@ from servoflow.drivers.bus import open_bus
 from servoflow.drivers.sim.emulator import EmulatedBus
 from servoflow.drivers.errors import PortPermissionDenied
 from servoflow.drivers.protocols.transport import Transport
+from servoflow.drivers.scan import bauds_for
 
 
 class Tty(io.StringIO):
@@ -139,7 +140,7 @@ def test_feetech_baud_sweep_listens_briefly_where_nothing_answers_and_misses_no_
     rows = [line.split()[:2] + line.split()[-1:] for line in out.splitlines()[1:-1]]
     assert rows == [["1", "feetech-sts", "115200"], ["200", "feetech-sts", "115200"]]
     # No per-id pass anywhere: one broadcast per baud, plus the model reads of the two found.
-    assert len(scan_cmd.bauds_for("feetech-sts")) <= len(pings) <= len(scan_cmd.bauds_for("feetech-sts")) + 4
+    assert len(bauds_for("feetech-sts")) <= len(pings) <= len(bauds_for("feetech-sts")) + 4
     # Listening ends after 50 ms of silence per baud instead of the fixed ~0.8 s window
     # (8 bauds took ~7 s before): timed in bench/scan.py, not here.
 
