@@ -23,6 +23,7 @@ from servoflow.config.loader import parse_config
 from servoflow.config.schema import DEFAULT_CONTROL_SOCKET
 from servoflow.drivers.control_table import Model
 from servoflow.drivers.units import JointUnits
+from servoflow.drivers.wire.codec import goal_write_bytes as goal_write_bytes_on_wire
 
 #: Follower defaults for a robot nobody has tuned yet: calm, no overshoot, no lead.
 DEFAULT_F = 1.5
@@ -51,7 +52,7 @@ class ScannedServo:
 
 def goal_write_bytes(protocol: str, servos: int) -> int:
     """Bytes of one goal sync write: 14 + 5N on P2.0, else 8 + 3N (docs/design/wire-protocols.md, section 6)."""
-    return 14 + 5 * servos if protocol == "dynamixel2" else 8 + 3 * servos
+    return goal_write_bytes_on_wire(protocol, servos)
 
 
 def suggest_rate(protocol: str, baudrate: int, servos: int) -> int:

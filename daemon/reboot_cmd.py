@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
+from servoflow.drivers import families
 from servoflow.drivers.errors import BusError
 
 from .control import ControlError
@@ -98,7 +99,7 @@ def handle_reboot(daemon: Daemon, supervisor: SafetySupervisor, req: Mapping[str
                            "the joint restarts by itself when the bus is back")
     was = supervisor.joints[k].state
     rebooted = False
-    if family == "dynamixel2":
+    if families.family(family).has_reboot:
         loop.submit(lambda: supervisor.suspend(k, "rebooting")).result(JOB_TIMEOUT)
         try:
             _on_worker(worker, lambda bus: bus.reboot(servo_id), f"{name}: reboot")

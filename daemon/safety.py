@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servoflow.config.schema import JointConfig, RobotConfig, SafetyConfig, TemperatureLimits, VoltageLimits
+from servoflow.drivers import families
 from servoflow.drivers.errors import BusError, ServoHardwareError
 
 if TYPE_CHECKING:
@@ -298,7 +299,7 @@ class SafetySupervisor:
                       "others keep running (clear with `servoflow reboot %s`)",
                       j.config.name, j.bus, j.config.id, bits, words, j.config.name)
             self._stop_commanding(j, FAULTED, f"hardware error: {words}", now)
-            if self.config.bus(j.bus).protocol != "dynamixel2":
+            if not families.family(self.config.bus(j.bus).protocol).fault_latches:
                 # Protocol 1.0 and Feetech servos take torque back by themselves once the
                 # cause is gone, and would then run to the last goal they were sent while
                 # they could not follow it. Their goal := where they are now.

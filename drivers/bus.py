@@ -16,9 +16,9 @@ Threading: every public method holds the bus's own lock for the whole transactio
 bus can be shared between threads, and two buses never wait for each other (no global
 state anywhere). Serial I/O releases the GIL while it waits.
 
-Drivers: ``dynamixel2`` (:mod:`.dynamixel2`), ``dynamixel1`` (:mod:`.dynamixel1`),
-``feetech-sts``/``feetech-scs`` (:mod:`.feetech`), and the in-process :class:`MockBus`
-(:mod:`.mock`). Open one with :func:`open_bus`.
+Drivers: one per family in :mod:`.protocols`, found through the family registry
+(:mod:`.families`), and the in-process :class:`MockBus` (:mod:`.sim.mock`). Open one with
+:func:`open_bus`.
 """
 from __future__ import annotations
 
@@ -35,6 +35,7 @@ from pathlib import Path
 from types import MappingProxyType, TracebackType
 from typing import Any, ClassVar, TypeVar
 
+from servoflow.drivers import families
 from servoflow.drivers.errors import (
     BusClosed,
     BusError,
@@ -932,25 +933,7 @@ def eeprom_rule(protocol: str) -> str:
 
 def bus_class(protocol: str) -> type[Bus]:
     """The driver class of a protocol family (imported on first use)."""
-    if protocol == "dynamixel2":
-        from servoflow.drivers.protocols.dynamixel2 import Dynamixel2Bus
-
-        return Dynamixel2Bus
-    if protocol == "dynamixel1":
-        from servoflow.drivers.protocols.dynamixel1 import Dynamixel1Bus
-
-        return Dynamixel1Bus
-    if protocol == "feetech-sts":
-        from servoflow.drivers.protocols.feetech import FeetechSTSBus
-
-        return FeetechSTSBus
-    if protocol == "feetech-scs":
-        from servoflow.drivers.protocols.feetech import FeetechSCSBus
-
-        return FeetechSCSBus
-    raise ValueError(
-        f"unknown protocol {protocol!r}: expected dynamixel2, dynamixel1, feetech-sts or feetech-scs"
-    )
+    return families.family(protocol).bus_class
 
 
 def open_bus(

@@ -22,8 +22,11 @@ import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
+from pathlib import Path
 from types import MappingProxyType
 from typing import Literal
+
+from servoflow.drivers.families import FAMILIES, family
 
 __all__ = [
     "FAMILIES",
@@ -49,18 +52,6 @@ __all__ = [
 ]
 
 ByteOrder = Literal["little", "big"]
-
-#: Protocol family names used everywhere in servoflow.
-FAMILIES: tuple[str, ...] = ("dynamixel2", "dynamixel1", "feetech-sts", "feetech-scs")
-
-_DATA_FILES: Mapping[str, str] = MappingProxyType(
-    {
-        "dynamixel2": "dynamixel2.toml",
-        "dynamixel1": "dynamixel1.toml",
-        "feetech-sts": "feetech_sts.toml",
-        "feetech-scs": "feetech_scs.toml",
-    }
-)
 
 
 class TableError(LookupError):
@@ -158,6 +149,8 @@ class Family:
     #: instructions); ping is always answered
     srl_read: int = 1
     srl_write: int = 2
+    #: one unit of the acceleration registers (profile / goal acceleration) in deg/s^2
+    acceleration_unit_dps2: float = 0.0
 
     def __hash__(self) -> int:
         return hash(self.name)
@@ -343,19 +336,12 @@ def _bit_words(bits: int, names: Mapping[int, str]) -> tuple[str, ...]:
 # --- loading -----------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _Catalogue:
-    families: Mapping[str, Family]
-    models: tuple[Model, ...]
-
-
 def _int_keys(table: Mapping[str, object]) -> Mapping[int, object]:
     return MappingProxyType({int(k): v for k, v in table.items()})
 
 
-def _load_family(name: str, text: str) -> tuple[Family, list[Model]]:
+def _load_family(name: str, text: str, source: str) -> tuple[Family, tuple[Model, ...]]:
     doc = tomllib.loads(text)
-    source = _DATA_FILES[name]
     if doc.get("family") != name:
         raise ValueError(f"{source}: family = {doc.get('family')!r}, expected {name!r}")
     fam = Family(
@@ -369,6 +355,7 @@ def _load_family(name: str, text: str) -> tuple[Family, list[Model]]:
         status_error_numbers=_int_keys(doc.get("status_error_numbers", {})),
         srl_read=int(doc["status_return_level"]["read"]),
         srl_write=int(doc["status_return_level"]["write"]),
+        acceleration_unit_dps2=float(doc.get("acceleration_unit_dps2", 0.0)),
     )
     sets: Mapping[str, Mapping[str, Mapping[str, object]]] = doc["register_sets"]
     out: list[Model] = []
@@ -418,7 +405,7 @@ def _load_family(name: str, text: str) -> tuple[Family, list[Model]]:
                 ),
             )
         )
-    return fam, out
+    return fam, tuple(out)
 
 
 def _replace_default(register: Register, value: int) -> Register:
@@ -436,38 +423,35 @@ def _replace_default(register: Register, value: int) -> Register:
 
 
 @functools.cache
-def _catalogue() -> _Catalogue:
-    # Loaded once and immutable afterwards (frozen dataclasses, MappingProxyType), so the
-    # cache is a pure memo of package data, not shared mutable state.
-    base = resources.files("servoflow.drivers").joinpath("tables")
-    families: dict[str, Family] = {}
-    all_models: list[Model] = []
-    for name, filename in _DATA_FILES.items():
-        fam, fam_models = _load_family(name, base.joinpath(filename).read_text(encoding="utf-8"))
-        families[name] = fam
-        all_models.extend(fam_models)
-    return _Catalogue(MappingProxyType(families), tuple(all_models))
+def _load(name: str, table: str | Path) -> tuple[Family, tuple[Model, ...]]:
+    # Keyed by the registry entry's (name, table), loaded on first use and immutable
+    # afterwards (frozen dataclasses, MappingProxyType): a pure memo of data files, not
+    # shared mutable state.
+    if isinstance(table, Path):
+        text, source = table.read_text(encoding="utf-8"), str(table)
+    else:
+        text = resources.files("servoflow.drivers").joinpath("tables", table).read_text(encoding="utf-8")
+        source = table
+    return _load_family(name, text, source)
+
+
+def _tables(name: str) -> tuple[Family, tuple[Model, ...]]:
+    return _load(name, family(name).table)
 
 
 # --- public lookups ----------------------------------------------------------------
 
 
-def _check_family(family: str) -> None:
-    if family not in _DATA_FILES:
-        raise ValueError(f"unknown protocol family {family!r} (expected one of {', '.join(FAMILIES)})")
-
-
 def get_family(family: str) -> Family:
     """Family facts (byte order, ids, status error bits...)."""
-    _check_family(family)
-    return _catalogue().families[family]
+    return _tables(family)[0]
 
 
 def models(family: str | None = None) -> list[Model]:
     """Every model, or those of one family."""
     if family is not None:
-        _check_family(family)
-    return [m for m in _catalogue().models if family is None or m.family == family]
+        return list(_tables(family)[1])
+    return [m for name in FAMILIES for m in _tables(name)[1]]
 
 
 def _norm(name: str) -> str:

@@ -23,11 +23,11 @@ from typing import Protocol
 
 from servoflow.drivers.bus import PingInfo, bus_class
 from servoflow.drivers.control_table import models
+from servoflow.drivers.families import SCAN_ORDER, family
+
+__all__ = ["DEFAULT_BAUD", "SCAN_ORDER", "Found", "NoProgress", "ScanProgress", "bauds_for", "scan_port"]
 
 DEFAULT_BAUD = 1_000_000
-#: Scan order when no protocol is given: Protocol 2.0 first (its broadcast ping is
-#: cheap and unambiguous), then the Feetech and Protocol 1.0 framings.
-SCAN_ORDER = ("dynamixel2", "feetech-sts", "feetech-scs", "dynamixel1")
 
 
 @dataclass(frozen=True)
@@ -107,11 +107,12 @@ def scan_port(
 
 
 def _dedupe(found: list[Found]) -> list[Found]:
-    """One entry per (id, baud) on the shared 1.0 framing: prefer a known model."""
-    best: dict[tuple[int, int, bool], Found] = {}
-    order: list[tuple[int, int, bool]] = []
+    """One entry per (id, baud, framing): families that share a framing (the 1.0 one) hear
+    each other's pings, so prefer the one whose table knows the model."""
+    best: dict[tuple[int, int, str], Found] = {}
+    order: list[tuple[int, int, str]] = []
     for f in found:
-        key = (f.info.id, f.baudrate, f.protocol == "dynamixel2")
+        key = (f.info.id, f.baudrate, family(f.protocol).framing)
         old = best.get(key)
         if old is None:
             best[key] = f

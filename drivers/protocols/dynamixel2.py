@@ -82,7 +82,7 @@ class Dynamixel2Bus(SerialBus):
         ``already``: the packet was sent by :meth:`_burst` and these bytes came back so far.
         """
         t = self.transport
-        parser = PacketParser("dynamixel2", "status")
+        parser = PacketParser(self.family, "status")
         match = _Match(ids, params, ordered, fast)
         if already is None:
             t.clear_input()

@@ -26,6 +26,7 @@ from servoflow.drivers.bus import Bus
 from servoflow.drivers.sim.emulator.firmware import Firmware, firmware_for
 from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome
 from servoflow.drivers.errors import BusTimeout, PortGone
+from servoflow.drivers.families import family as family_entry
 from servoflow.drivers.control_table import Model, get_model
 
 
@@ -61,16 +62,18 @@ class MockBus(Bus):
             family = first.family if isinstance(first, Model) else "dynamixel2"
         self.family = family  # type: ignore[misc]  # per instance: one class for every family
         super().__init__(clock=clock, **kwargs)
-        self.has_broadcast_ping = family in ("dynamixel2", "feetech-sts")  # type: ignore[misc]
-        self.has_reboot = family == "dynamixel2"  # type: ignore[misc]
-        self.unlock_eeprom = family.startswith("feetech")  # type: ignore[misc]
+        driver = family_entry(family).bus_class  # the real driver's instruction support
+        self.has_broadcast_ping = driver.has_broadcast_ping  # type: ignore[misc]
+        self.has_reboot = driver.has_reboot  # type: ignore[misc]
+        self.unlock_eeprom = driver.unlock_eeprom  # type: ignore[misc]
         self._firmware: Firmware = firmware_for(family)
         self._servos: dict[int, EmulatedServo] = {}
         now = clock()
         for servo_id, model in pairs:
             self._check_id(servo_id)
             m = get_model(model, family) if isinstance(model, str) else model
-            servo = EmulatedServo(m, servo_id, rng_seed=seed * 1009 + servo_id, clock_start=now)
+            servo = EmulatedServo(m, servo_id, rng_seed=seed * 1009 + servo_id, clock_start=now,
+                                  rules=self._firmware.rules)
             self._servos[servo_id] = servo
             self.set_model(servo_id, m)
         for servo_id, ticks in (positions or {}).items():

@@ -13,10 +13,8 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from servoflow.drivers.control_table import Model
+from servoflow.drivers.control_table import Model, get_family
 
 # Integration step: small enough that a 1 Mbps bus polled at 1 kHz sees smooth motion,
 # large enough that idle catch-up after seconds of silence stays cheap.
@@ -30,22 +28,6 @@ THERMAL_TAU_S = 240.0
 # Position error (degrees) at which a blocked servo reaches full (stall) load.
 STALL_ERROR_DEG = 5.0
 
-# One unit of the acceleration register in deg/s^2, per family. Velocity units come from the
-# model table (``Model.velocity_unit_dps``) where it has them; these are the family fallbacks.
-_ACCEL_UNIT_DPS2 = {
-    "dynamixel2": 214.577 * 360.0 / 3600.0,  # Profile Acceleration: 214.577 rev/min^2
-    "dynamixel1": 8.583,                     # MX Goal Acceleration; AX has none
-    "feetech-sts": 100.0 * 360.0 / 4096.0,   # Acceleration: 100 steps/s^2
-    "feetech-scs": 100.0 * 360.0 / 1024.0,
-}
-_VELOCITY_UNIT_DPS = {
-    "dynamixel2": 0.229 * 6.0,               # 0.229 rpm
-    "dynamixel1": 0.111 * 6.0,               # AX 0.111 rpm (MX-28: 0.114, from its table)
-    "feetech-sts": 360.0 / 4096.0,           # Goal Speed: steps/s
-    "feetech-scs": 360.0 / 1024.0,
-}
-
-
 @dataclass(frozen=True)
 class MotionUnits:
     """Register units of one model, for converting settings and present values."""
@@ -56,9 +38,9 @@ class MotionUnits:
 
 
 def motion_units(model: Model) -> MotionUnits:
-    velocity = getattr(model, "velocity_unit_dps", None) or _VELOCITY_UNIT_DPS[model.family]
-    accel = getattr(model, "acceleration_unit_dps2", None) or _ACCEL_UNIT_DPS2[model.family]
-    return MotionUnits(model.resolution / model.range_deg, float(velocity), float(accel))
+    """The model's units: velocity from its table, acceleration from its family's."""
+    accel = get_family(model.family).acceleration_unit_dps2
+    return MotionUnits(model.resolution / model.range_deg, float(model.velocity_unit_dps), float(accel))
 
 
 def _register_default(model: Model, name: str, fallback: float) -> float:

@@ -18,8 +18,10 @@ from collections.abc import Iterable, Mapping, Sequence
 from types import ModuleType
 from typing import Literal
 
+from servoflow.drivers import families
+from servoflow.drivers.control_table import ByteOrder, Register, get_family, get_model, pack_value
+
 from . import wire_dxl1, wire_dxl2
-from servoflow.drivers.control_table import FAMILIES, ByteOrder, Register, get_family, pack_value
 from .wire_packets import (
     CorruptPacket,
     FastEntry,
@@ -48,6 +50,7 @@ __all__ = [
     "Unsupported",
     "WireError",
     "codec_for",
+    "goal_write_bytes",
 ]
 
 Kind = Literal["status", "instruction"]
@@ -75,8 +78,7 @@ class PacketParser:
     def __init__(
         self, family: str, kind: Kind = "status", *, max_length: int = wire_dxl2.MAX_LENGTH
     ) -> None:
-        if family not in FAMILIES:
-            raise ValueError(f"unknown protocol family {family!r}")
+        self._framing = families.family(family).framing_module
         if kind not in ("status", "instruction"):
             raise ValueError(f"kind must be 'status' or 'instruction', not {kind!r}")
         self.family = family
@@ -90,12 +92,9 @@ class PacketParser:
     def feed(self, data: bytes | bytearray | memoryview) -> list[ParseResult]:
         self._buf += data
         out: list[ParseResult] = []
-        p2 = self.family == "dynamixel2"
+        find = self._framing.find_packet
         while self._buf:
-            if p2:
-                used, item = wire_dxl2.scan(self._buf, self.max_length)
-            else:
-                used, item = wire_dxl1.scan(self._buf, self.kind)
+            used, item = find(self._buf, self.kind, self.max_length)
             if used == 0:
                 break
             del self._buf[:used]
@@ -126,7 +125,7 @@ class PacketParser:
         only the caller knows no more are coming, so it calls this.
         """
         out: list[ParseResult] = []
-        header = wire_dxl2.HEADER if self.family == "dynamixel2" else wire_dxl1.HEADER
+        header = self._framing.HEADER
         while self._buf:
             if self._buf.startswith(header) and len(self._buf) > len(header):
                 self.corrupt += 1
@@ -173,7 +172,7 @@ class Codec:
 
     def decode(self, frame: bytes, kind: Kind = "status") -> Packet:
         """One complete frame; :class:`WireError` when it is not valid."""
-        return wire_dxl1.decode(frame, kind) if self._framing is wire_dxl1 else wire_dxl2.decode(frame)
+        return self._framing.decode_frame(frame, kind)  # type: ignore[no-any-return]
 
     def status_size(self, n_params: int) -> int:
         """Bytes on the wire of a status with ``n_params`` data bytes (no stuffing)."""
@@ -238,8 +237,8 @@ class Dxl2Codec(Codec):
 
     has_sync_read = has_bulk_read = has_fast_read = has_reboot = True
 
-    def __init__(self) -> None:
-        super().__init__("dynamixel2", wire_dxl2)
+    def __init__(self, family: str = "dynamixel2") -> None:
+        super().__init__(family, wire_dxl2)
 
     def factory_reset(self, id_: int, mode: int = 0xFF) -> bytes:
         """mode 0xFF all, 0x01 all but ID, 0x02 all but ID and baud."""
@@ -275,8 +274,8 @@ class Dxl1Codec(Codec):
 
     has_bulk_read = True
 
-    def __init__(self) -> None:
-        super().__init__("dynamixel1", wire_dxl1)
+    def __init__(self, family: str = "dynamixel1") -> None:
+        super().__init__(family, wire_dxl1)
 
     def bulk_read(self, items: Iterable[tuple[int, int, int]]) -> bytes:
         return wire_dxl1.bulk_read(items)
@@ -288,8 +287,6 @@ class FeetechCodec(Codec):
     has_sync_read = True
 
     def __init__(self, family: str = "feetech-sts") -> None:
-        if family not in ("feetech-sts", "feetech-scs"):
-            raise ValueError(f"not a Feetech family: {family!r}")
         super().__init__(family, wire_dxl1)
 
     def factory_reset(self, id_: int) -> bytes:
@@ -300,11 +297,13 @@ class FeetechCodec(Codec):
 
 
 def codec_for(family: str) -> Codec:
-    """A new codec for ``family`` ("dynamixel2", "dynamixel1", "feetech-sts", "feetech-scs")."""
-    if family == "dynamixel2":
-        return Dxl2Codec()
-    if family == "dynamixel1":
-        return Dxl1Codec()
-    if family in ("feetech-sts", "feetech-scs"):
-        return FeetechCodec(family)
-    raise ValueError(f"unknown protocol family {family!r} (expected one of {', '.join(FAMILIES)})")
+    """A new codec for ``family`` (its registry entry's codec class)."""
+    return families.family(family).codec_class(family)  # type: ignore[call-arg]
+
+
+def goal_write_bytes(family: str, servos: int) -> int:
+    """Bytes on the wire of one Goal Position sync write to ``servos`` servos of the family's
+    default model (14 + 5N on Protocol 2.0, 8 + 3N on the 1.0 framing)."""
+    goal = get_model(families.family(family).default_model, family).reg("goal_position")
+    codec = codec_for(family)
+    return len(codec.sync_write(goal.address, goal.size, [(i, bytes(goal.size)) for i in range(servos)]))

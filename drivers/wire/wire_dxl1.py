@@ -267,3 +267,16 @@ def scan(buf: bytes | bytearray, kind: str = "status") -> tuple[int, ParseResult
     if kind == "status" and frame[4] & 0x80:
         return 1, CorruptPacket(frame, "ERR byte has bit 7 set")
     return total, _to_packet(frame, kind)
+
+
+# --- the framing interface every wire module offers (see servoflow.drivers.families) ----
+
+
+def find_packet(buf: bytes | bytearray, kind: str, max_length: int) -> tuple[int, ParseResult | None]:
+    """:func:`scan` behind the common signature; ``max_length`` is moot (LEN is one byte)."""
+    return scan(buf, kind)
+
+
+def decode_frame(frame: bytes, kind: str) -> Instruction | Status:
+    """:func:`decode` behind the common signature."""
+    return decode(frame, kind)

@@ -453,3 +453,16 @@ def scan(buf: bytes | bytearray, max_length: int = MAX_LENGTH) -> tuple[int, Par
         return total, _decode_checked(frame)
     except WireError as exc:
         return 1, CorruptPacket(frame, exc.reason)
+
+
+# --- the framing interface every wire module offers (see servoflow.drivers.families) ----
+
+
+def find_packet(buf: bytes | bytearray, kind: str, max_length: int) -> tuple[int, ParseResult | None]:
+    """:func:`scan` behind the common signature; ``kind`` is moot (packets say what they are)."""
+    return scan(buf, max_length)
+
+
+def decode_frame(frame: bytes, kind: str) -> Instruction | Status | FastStatus:
+    """:func:`decode` behind the common signature."""
+    return decode(frame)

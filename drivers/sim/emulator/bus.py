@@ -22,13 +22,13 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
 
-from servoflow.drivers.wire import wire_dxl2
 from servoflow.drivers.sim.emulator.faults import FaultConfig, FaultCounters, apply_faults
 from servoflow.drivers.sim.emulator.firmware import Firmware, Reply, firmware_for
 from servoflow.drivers.sim.emulator.pty_link import PtyLink
 from servoflow.drivers.sim.emulator.servo import EmulatedServo
-from servoflow.drivers.control_table import FAMILIES, Model, get_family, get_model
-from servoflow.drivers.wire.codec import PacketParser
+from servoflow.drivers.control_table import Model, get_family, get_model
+from servoflow.drivers.families import family
+from servoflow.drivers.wire.codec import PacketParser, codec_for
 from servoflow.drivers.wire.wire_packets import CorruptPacket, Instruction, ParseResult
 
 log = logging.getLogger(__name__)
@@ -91,8 +91,7 @@ class EmulatedBus:
         feetech_sync_read: bool | None = None,
         name: str | None = None,
     ) -> None:
-        if protocol not in FAMILIES:
-            raise ValueError(f"protocol {protocol!r}: expected one of {', '.join(FAMILIES)}")
+        family(protocol)  # ValueError naming the known families
         self.protocol = protocol
         self.name = name or protocol
         self.baudrate = int(baudrate)
@@ -111,6 +110,7 @@ class EmulatedBus:
         self._link = PtyLink(link)
         self._fault_rng = random.Random(seed)
         self._parser = PacketParser(protocol, "instruction")
+        self._codec = codec_for(protocol)
         self._outbox: list[tuple[float, int, bytes]] = []
         self._seq = 0
         self._line_free_at = 0.0
@@ -128,7 +128,8 @@ class EmulatedBus:
             raise ValueError(f"servo id {servo_id} outside 0..{get_family(self.protocol).max_id}")
         if any(s.id == servo_id for s in self._servos):
             raise ValueError(f"servo id {servo_id} is already on bus {self.name}")
-        servo = EmulatedServo(m, servo_id, rng_seed=self.seed * 1009 + servo_id, clock_start=self._clock())
+        servo = EmulatedServo(m, servo_id, rng_seed=self.seed * 1009 + servo_id, clock_start=self._clock(),
+                              rules=self._firmware.rules)
         if m.has("baud_rate"):
             servo.registers["baud_rate"] = m.baud_code(self.baudrate)
         with self._lock:
@@ -327,9 +328,7 @@ class EmulatedBus:
             self._schedule(replies, arrived, request_len, host_baud or self.baudrate)
 
     def _request_size(self, packet: Instruction) -> int:
-        if self.protocol == "dynamixel2":
-            return len(wire_dxl2.encode_instruction(packet.id, packet.instruction, packet.params))
-        return 6 + len(packet.params)
+        return len(self._codec.encode_instruction(packet.id, packet.instruction, packet.params))
 
     def _schedule(self, replies: list[Reply], arrived: float, request_len: int, baud: int) -> None:
         byte_time = BITS_PER_BYTE / baud
@@ -380,15 +379,8 @@ class EmulatedRobot:
 
     ``config``: a ``servoflow.config`` RobotConfig (``.buses`` with name/protocol/port/
     baudrate, ``.joints`` with bus/id/model). Joints without a model get the family's
-    default model (``DEFAULT_MODELS``).
+    default model (its registry entry's ``default_model``).
     """
-
-    DEFAULT_MODELS: Mapping[str, str] = {
-        "dynamixel2": "XL430-W250",
-        "dynamixel1": "AX-12A",
-        "feetech-sts": "STS3215",
-        "feetech-scs": "SCS0009",
-    }
 
     def __init__(self, config: object, *, wire_timing: bool = False, seed: int = 0,
                  links: Mapping[str, str] | None = None, clock: Callable[[], float] | None = None) -> None:
@@ -399,7 +391,7 @@ class EmulatedRobot:
             if "://" in port:
                 raise ValueError(f"bus {bus_cfg.name}: port {port!r} is a URL; the emulator needs a file path")
             servos = [
-                (j.id, j.model or self.DEFAULT_MODELS[bus_cfg.protocol])
+                (j.id, j.model or family(bus_cfg.protocol).default_model)
                 for j in getattr(config, "joints") if j.bus == bus_cfg.name
             ]
             self.buses[bus_cfg.name] = EmulatedBus(

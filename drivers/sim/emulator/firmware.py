@@ -10,9 +10,11 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
+from servoflow.drivers.families import family as family_entry
+from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome, ServoRules
 from servoflow.drivers.wire import wire_dxl1, wire_dxl2
-from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome
 from servoflow.drivers.wire.wire_dxl1 import FeetechInst, P1Inst
 from servoflow.drivers.wire.wire_dxl2 import Inst
 from servoflow.drivers.wire.wire_packets import CorruptPacket, Instruction, ParseResult, WireError
@@ -34,16 +36,20 @@ class Reply:
 
 
 class Firmware(ABC):
-    """Instruction handling of one protocol family."""
+    """Instruction handling of one protocol family, and (``rules``) how its servos treat
+    writes. ``sync_read`` is for firmware that may lack Sync Read (Feetech); the others
+    ignore it."""
 
     family: str
+    rules: ClassVar[ServoRules]
     #: bytes at the front of a status packet a corruption fault leaves alone
     header_len: int
     #: Status Return Level needed for a reply to a read / to any other instruction
     srl_read: int
     srl_other: int
 
-    def __init__(self) -> None:
+    def __init__(self, family: str, *, sync_read: bool | None = None) -> None:
+        self.family = family
         self._index: dict[int, list[EmulatedServo]] = {}
 
     def handle(self, packet: ParseResult, servos: Sequence[EmulatedServo]) -> list[Reply]:
@@ -124,7 +130,7 @@ _BACKUP_MAGIC = b"CTRL"
 
 
 class Dxl2Firmware(Firmware):
-    family = "dynamixel2"
+    rules = ServoRules(strict_writes=True, goal_limited=True)
     header_len = 8  # FF FF FD 00 ID LEN LEN 55
     srl_read = 1
     srl_other = 2
@@ -334,7 +340,9 @@ class _FF1Firmware(Firmware):
 
 
 class Dxl1Firmware(_FF1Firmware):
-    family = "dynamixel1"
+    # Lock (47) = 1 freezes everything but addresses 24..35 until power-off; a goal write
+    # switches torque on; both position limits 0 is wheel mode (no goal check).
+    rules = ServoRules(lock_spares=(24, 35), goal_limited=True, zero_limits_wheel=True, torque_on_goal=True)
     srl_read = 1
     srl_other = 2
 
@@ -388,11 +396,12 @@ class FeetechFirmware(_FF1Firmware):
 
     srl_read = 0
     srl_other = 1
+    #: whether this firmware answers Sync Read and broadcast Ping unless told otherwise
+    answers_sync_read: ClassVar[bool] = False
 
     def __init__(self, family: str, *, sync_read: bool | None = None) -> None:
-        super().__init__()
-        self.family = family
-        self.sync_read = (family == "feetech-sts") if sync_read is None else sync_read
+        super().__init__(family)
+        self.sync_read = self.answers_sync_read if sync_read is None else sync_read
 
     def error_byte(self, servo: EmulatedServo, outcome: Outcome) -> int:
         # Feetech status bits report hardware state only; a refused write is just ignored.
@@ -415,11 +424,19 @@ class FeetechFirmware(_FF1Firmware):
         return []  # unknown instructions are ignored
 
 
+class FeetechSTSFirmware(FeetechFirmware):
+    """STS/SMS: Sync Read, broadcast Ping, Torque Enable = 128 recentres."""
+
+    rules = ServoRules(status_return_levels=2, recentre_value=128, homing_offset_sign=-1)
+    answers_sync_read = True
+
+
+class FeetechSCSFirmware(FeetechFirmware):
+    """SCS: neither Sync Read nor broadcast Ping unless told otherwise."""
+
+    rules = ServoRules(status_return_levels=2, homing_offset_sign=-1)
+
+
 def firmware_for(family: str, *, feetech_sync_read: bool | None = None) -> Firmware:
-    if family == "dynamixel2":
-        return Dxl2Firmware()
-    if family == "dynamixel1":
-        return Dxl1Firmware()
-    if family in ("feetech-sts", "feetech-scs"):
-        return FeetechFirmware(family, sync_read=feetech_sync_read)
-    raise ValueError(f"unknown protocol family {family!r}")
+    """The firmware of ``family``'s registry entry; ``feetech_sync_read`` as ``sync_read``."""
+    return family_entry(family).firmware_class(family, sync_read=feetech_sync_read)

@@ -18,6 +18,7 @@ import logging
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 
+from servoflow.drivers.families import family as family_entry
 from servoflow.drivers.sim.motion import ServoMotion
 from servoflow.drivers.control_table import Family, Model, Register, from_raw, get_family, pack_raw, to_raw, unpack_raw
 
@@ -36,11 +37,34 @@ class Outcome(enum.Enum):
     ACCESS = "access"        # read-only, undefined address, EEPROM while torque on
 
 
-# Feetech STS: writing this to Torque Enable recentres (present position becomes 2048).
-FEETECH_RECENTRE = 128
 # Feetech STS Present Current at full load, in its 6.5 mA unit (about 2.6 A stall). Dynamixel
 # models with current sensing read their Current Limit default at full load instead.
 _FEETECH_STALL_CURRENT = 400
+
+
+@dataclass(frozen=True)
+class ServoRules:
+    """How one family's firmware treats host writes, beyond what the control table says.
+    Each firmware class (:mod:`.firmware`) carries its family's."""
+
+    #: refuse a write touching a read-only, locked or partly covered register with an error
+    #: (Protocol 2.0); otherwise skip those bytes silently (P1, Feetech)
+    strict_writes: bool = False
+    #: Lock = 1 freezes every register but this address span (inclusive) until power-off
+    #: (Protocol 1.0); None: the Lock guards the EEPROM only
+    lock_spares: tuple[int, int] | None = None
+    #: a goal outside the position limits is refused (Data Limit / Angle Limit error)
+    goal_limited: bool = False
+    #: both position limits 0 mean wheel mode: no goal check (Protocol 1.0)
+    zero_limits_wheel: bool = False
+    #: writing a goal switches torque on (Protocol 1.0)
+    torque_on_goal: bool = False
+    #: Status Return Level takes 0 .. this - 1
+    status_return_levels: int = 3
+    #: Torque Enable value that makes the present position the centre (Feetech STS: 128)
+    recentre_value: int | None = None
+    #: present = actual + sign * Homing Offset (Dynamixel +1, Feetech -1)
+    homing_offset_sign: int = 1
 
 
 @dataclass(frozen=True)
@@ -52,9 +76,11 @@ class ReadResult:
 class EmulatedServo:
     """Firmware state of one servo on an emulated bus."""
 
-    def __init__(self, model: Model, servo_id: int, *, rng_seed: int = 0, clock_start: float = 0.0) -> None:
+    def __init__(self, model: Model, servo_id: int, *, rng_seed: int = 0, clock_start: float = 0.0,
+                 rules: ServoRules | None = None) -> None:
         self.model = model
         self.family: Family = get_family(model.family)
+        self.rules = rules if rules is not None else family_entry(model.family).firmware_class.rules
         self._order = model.byte_order
         self.memory = model.default_memory()
         self._power_on_memory = bytes(self.memory)
@@ -353,7 +379,7 @@ class EmulatedServo:
     # --- write rules --------------------------------------------------------------
     def _stage_write(self, address: int, data: bytes) -> tuple[Outcome, dict[str, int]]:
         """Check a write like the firmware; return the register values it would set."""
-        strict = self.family.name == "dynamixel2"
+        strict = self.rules.strict_writes
         end = address + len(data)
         if not data:
             return Outcome.LENGTH, {}
@@ -391,9 +417,9 @@ class EmulatedServo:
         policy = self.family.eeprom_policy
         if policy == "torque_off":
             return not (r.eeprom and self.motion.torque)
-        if self.family.name == "dynamixel1":
-            # Lock (47) = 1 freezes everything but addresses 24..35 until power-off.
-            return not self._get_or("lock", 0) or 24 <= r.address <= 35
+        spares = self.rules.lock_spares
+        if spares is not None:
+            return not self._get_or("lock", 0) or spares[0] <= r.address <= spares[1]
         return not (r.eeprom and self._get_or("lock", 0))
 
     def _validate(self, values: Mapping[str, int]) -> Outcome:
@@ -409,25 +435,25 @@ class EmulatedServo:
             if name == "goal_position" and self._goal_limited:
                 low = values.get("min_position_limit", self._get("min_position_limit"))
                 high = values.get("max_position_limit", self._get("max_position_limit"))
-                wheel = self.family.name == "dynamixel1" and low == high == 0
+                wheel = self.rules.zero_limits_wheel and low == high == 0
                 if not wheel and not low <= value <= high:
                     return Outcome.LIMIT
         return Outcome.OK
 
     def _build_rules(self) -> None:
         """Per-register value rules, computed once per servo."""
-        family = self.family.name
+        rules = self.rules
         self._bounds = {name: (r.min_value, r.max_value) for name, r in self.model.registers.items()}
         allowed: dict[str, frozenset[int]] = {
             "id": frozenset(range(self.family.max_id + 1)),
             "baud_rate": frozenset(self.model.baud_codes),
-            "status_return_level": frozenset(range(2 if family.startswith("feetech") else 3)),
-            "torque_enable": frozenset({0, 1, FEETECH_RECENTRE} if family == "feetech-sts" else {0, 1}),
+            "status_return_level": frozenset(range(rules.status_return_levels)),
+            "torque_enable": frozenset({0, 1} if rules.recentre_value is None else {0, 1, rules.recentre_value}),
         }
         if self.model.operating_modes:
             allowed["operating_mode"] = frozenset(self.model.operating_modes.values())
         self._allowed = {name: values for name, values in allowed.items() if self.model.has(name)}
-        self._goal_limited = family.startswith("dynamixel") and self.model.has("min_position_limit")
+        self._goal_limited = rules.goal_limited and self.model.has("min_position_limit")
 
     def _commit(self, values: Mapping[str, int]) -> None:
         old_offset = self._get_or("homing_offset", 0)
@@ -445,14 +471,14 @@ class EmulatedServo:
     def _apply(self, name: str, value: int, old_offset: int) -> None:
         m = self.motion
         if name == "torque_enable":
-            if value == FEETECH_RECENTRE and self.family.name == "feetech-sts":
+            if self.rules.recentre_value is not None and value == self.rules.recentre_value:
                 self._recentre()
                 self._put("torque_enable", 1 if m.torque else 0)
             else:
                 self._set_torque(bool(value))
         elif name == "goal_position":
             m.goal = value
-            if self.family.name == "dynamixel1" and not m.torque and not self._shutdown:
+            if self.rules.torque_on_goal and not m.torque and not self._shutdown:
                 # Protocol 1.0 firmware switches torque on when a goal is written.
                 self._set_torque(True)
         elif name in ("profile_velocity", "moving_speed", "goal_speed"):
@@ -466,7 +492,7 @@ class EmulatedServo:
             m.set_limits(lo, hi)
         elif name == "homing_offset":
             # Dynamixel: present = actual + offset; Feetech: present = actual - offset.
-            sign = 1 if self.family.name.startswith("dynamixel") else -1
+            sign = self.rules.homing_offset_sign
             # The horn stays put, its reading shifts; the Goal Position register keeps its number.
             m.position = max(m.min_position, min(m.max_position, m.position + sign * (value - old_offset)))
         elif name == "present_position":  # test setter only (read-only for the host): the
