@@ -26,6 +26,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Literal
 
+from servoflow.drivers.errors import RegisterValueError, TableError, UnknownModel, UnknownRegister
 from servoflow.drivers.families import FAMILIES, family
 
 __all__ = [
@@ -52,42 +53,6 @@ __all__ = [
 ]
 
 ByteOrder = Literal["little", "big"]
-
-
-class TableError(LookupError):
-    """Base class for model/register lookup failures."""
-
-
-class UnknownModel(TableError):
-    """No model of that name (or family) exists in the tables."""
-
-    def __init__(
-        self, name: str, family: str | None = None, known: Iterable[str] = (), reason: str = ""
-    ) -> None:
-        where = f" in family {family!r}" if family else ""
-        hint = f" (known: {', '.join(sorted(set(known)))})" if known else ""
-        super().__init__(reason or f"unknown servo model {name!r}{where}{hint}")
-        self.name = name
-        self.family = family
-
-
-class UnknownRegister(TableError):
-    """The model has no register of that name."""
-
-    def __init__(self, model: str, family: str, register: str) -> None:
-        super().__init__(f"model {model} ({family}) has no register {register!r}")
-        self.model = model
-        self.family = family
-        self.register = register
-
-
-class RegisterValueError(ValueError):
-    """A value does not fit the register's encoding (size, sign)."""
-
-    def __init__(self, register: str, value: int, reason: str) -> None:
-        super().__init__(f"register {register}: value {value} {reason}")
-        self.register = register
-        self.value = value
 
 
 @dataclass(frozen=True)
@@ -211,10 +176,6 @@ class Model:
     def byte_order(self) -> ByteOrder:
         """Byte order of multi-byte register values on this model's bus."""
         return get_family(self.family).byte_order
-
-    @property
-    def degrees_per_tick(self) -> float:
-        return self.range_deg / self.resolution
 
     @property
     def max_tick(self) -> int:

@@ -1,4 +1,9 @@
-"""Typed bus errors: every failure a caller can act on has its own class.
+"""Typed errors of the drivers, under servoflow's one root: every failure a caller can act
+on has its own class, and each keeps the builtin base it always had (a bad value is still a
+ValueError, a wrong name a LookupError), so existing ``except`` clauses keep working.
+
+This module imports nothing of servoflow: the tables, the registry, the wire codecs and the
+buses all import their errors from here.
 
 The vendor SDKs return integer result codes (COMM_RX_TIMEOUT = -3001 / -6 ...) that are easy
 to ignore; their ``readNByteTxRx`` helpers even return 0 as the "value" on failure. The
@@ -9,13 +14,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-# Lookup failures are raised by the tables themselves; re-exported so callers catch them
-# from one place. They are LookupErrors, not BusErrors: a wrong name is a programming or
-# configuration error, not a bus condition.
-from servoflow.drivers.control_table import RegisterValueError, UnknownModel, UnknownRegister
-
 __all__ = [
-    "ServoflowError",
+    "ServoflowError", "TableError", "UnknownFamily",
     "BusClosed", "BusError", "BusTimeout", "CorruptReply", "EepromLocked", "InvalidId", "NotSupported",
     "PortError", "PortGone", "PortInUse", "PortNotFound", "PortPermissionDenied", "ReadOnlyRegister",
     "RegisterValueError", "ServoCommandError", "ServoError", "ServoHardwareError",
@@ -27,6 +27,53 @@ class ServoflowError(Exception):
     """The root of every error servoflow raises on purpose (bus, config, input, control,
     bring-up): one ``except`` catches them all, and the CLI maps its branches to exit codes.
     It lives in the lowest layer so that every package can derive from it."""
+
+
+class UnknownFamily(ServoflowError, ValueError):
+    """No protocol family of that name is registered (:mod:`servoflow.drivers.families`)."""
+
+
+# --- lookups in the control tables (raised by servoflow.drivers.control_table) -----------
+
+
+class TableError(ServoflowError, LookupError):
+    """A model or register lookup failed: a wrong name is a programming or configuration
+    error, not a bus condition, hence a LookupError and not a BusError."""
+
+
+class UnknownModel(TableError):
+    """No model of that name (or family) exists in the tables."""
+
+    def __init__(
+        self, name: str, family: str | None = None, known: Iterable[str] = (), reason: str = ""
+    ) -> None:
+        where = f" in family {family!r}" if family else ""
+        hint = f" (known: {', '.join(sorted(set(known)))})" if known else ""
+        super().__init__(reason or f"unknown servo model {name!r}{where}{hint}")
+        self.name = name
+        self.family = family
+
+
+class UnknownRegister(TableError):
+    """The model has no register of that name."""
+
+    def __init__(self, model: str, family: str, register: str) -> None:
+        super().__init__(f"model {model} ({family}) has no register {register!r}")
+        self.model = model
+        self.family = family
+        self.register = register
+
+
+class RegisterValueError(ServoflowError, ValueError):
+    """A value does not fit the register's encoding (size, sign)."""
+
+    def __init__(self, register: str, value: int, reason: str) -> None:
+        super().__init__(f"register {register}: value {value} {reason}")
+        self.register = register
+        self.value = value
+
+
+# --- the bus ------------------------------------------------------------------------------
 
 
 class BusError(ServoflowError):

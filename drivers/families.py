@@ -10,7 +10,7 @@ driver class and is read from it.
 
 The parts are named as ``"module:attribute"`` strings and imported on first use, as
 python-can names its backends: looking a family up never loads a vendor SDK, and the
-registry imports nothing of servoflow, so every drivers module may use it.
+registry imports nothing of servoflow but its errors, so every drivers module may use it.
 
 Adding a family: docs/reference/drivers.md, "Adding a servo family".
 """
@@ -22,6 +22,8 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, overload
+
+from servoflow.drivers.errors import UnknownFamily
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -127,11 +129,12 @@ _REGISTRY: dict[str, ServoFamily] = {f.name: f for f in _BUILTIN}
 
 
 def family(name: str) -> ServoFamily:
-    """The entry of family ``name``; ValueError naming the known ones otherwise."""
+    """The entry of family ``name``; :class:`UnknownFamily` (a ValueError) naming the known
+    ones otherwise."""
     try:
         return _REGISTRY[name]
     except (KeyError, TypeError):
-        raise ValueError(f"unknown protocol family {name!r} (expected one of {', '.join(_REGISTRY)})") from None
+        raise UnknownFamily(f"unknown protocol family {name!r} (expected one of {', '.join(_REGISTRY)})") from None
 
 
 def register_family(entry: ServoFamily) -> None:

@@ -20,6 +20,7 @@ from typing import Literal
 
 from servoflow.drivers import families
 from servoflow.drivers.control_table import ByteOrder, Register, get_family, get_model, pack_value
+from servoflow.drivers.errors import ServoflowError
 
 from . import wire_dxl1, wire_dxl2
 from .wire_packets import (
@@ -56,7 +57,7 @@ __all__ = [
 Kind = Literal["status", "instruction"]
 
 
-class Unsupported(NotImplementedError):
+class Unsupported(ServoflowError, NotImplementedError):
     """The protocol family has no such instruction (e.g. Sync Read on Protocol 1.0)."""
 
     def __init__(self, family: str, what: str) -> None:

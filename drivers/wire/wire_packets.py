@@ -13,6 +13,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Union
 
+from servoflow.drivers.errors import ServoflowError
+
 __all__ = [
     "CorruptPacket",
     "FastEntry",
@@ -28,7 +30,7 @@ __all__ = [
 ]
 
 
-class WireError(ValueError):
+class WireError(ServoflowError, ValueError):
     """A frame or parameter block is malformed; ``reason`` says how."""
 
     def __init__(self, reason: str, frame: bytes = b"") -> None:

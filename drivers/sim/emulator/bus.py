@@ -136,11 +136,6 @@ class EmulatedBus:
             self._servos.append(servo)
         return servo
 
-    def remove_servo(self, servo_id: int) -> None:
-        """Take a servo off the bus (cable pulled at one servo)."""
-        with self._lock:
-            self._servos = [s for s in self._servos if s.id != servo_id]
-
     def servo(self, servo_id: int) -> EmulatedServo:
         for s in self._servos:
             if s.id == servo_id:

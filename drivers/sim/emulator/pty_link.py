@@ -28,6 +28,8 @@ import termios
 import tty
 from pathlib import Path
 
+from servoflow.drivers.errors import ServoflowError
+
 log = logging.getLogger(__name__)
 
 # struct termios2 (asm-generic/termbits.h): 4 tcflag_t, c_line, c_cc[19], c_ispeed, c_ospeed
@@ -38,7 +40,7 @@ _TERMIOS2_INTS = 11
 _OSPEED_INDEX = 10
 
 
-class LinkInUse(FileExistsError):
+class LinkInUse(ServoflowError, FileExistsError):
     """Something exists at the link path; the emulator does not replace it."""
 
 
