@@ -13,6 +13,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Union
 
+from servoflow.drivers.errors import ServoflowError
+
 __all__ = [
     "CorruptPacket",
     "FastEntry",
@@ -28,7 +30,7 @@ __all__ = [
 ]
 
 
-class WireError(ValueError):
+class WireError(ServoflowError, ValueError):
     """A frame or parameter block is malformed; ``reason`` says how."""
 
     def __init__(self, reason: str, frame: bytes = b"") -> None:
@@ -74,7 +76,7 @@ class FastStatus:
     """A Protocol 2.0 Fast Sync/Bulk Read reply (ID 0xFE, never stuffed).
 
     Its split into devices depends on the requested lengths, so it is kept whole;
-    ``servoflow.drivers.wire_dxl2.split_fast_status`` checks every per-device CRC.
+    ``servoflow.drivers.wire.wire_dxl2.split_fast_status`` checks every per-device CRC.
     """
 
     frame: bytes

@@ -3,7 +3,7 @@
 ``FF FF ID LEN INST|ERR params ~sum`` (docs/design/wire-protocols.md, sections 2 and 4). The framing is the
 same for both vendors; the instruction sets differ (Feetech has Sync Read 0x82 and its
 own Reset, Protocol 1.0 has Bulk Read 0x92). Multi-byte register *values* are not
-touched here: callers pack them with ``servoflow.drivers.tables`` in the bus's byte order,
+touched here: callers pack them with ``servoflow.drivers.control_table`` in the bus's byte order,
 so an STS and an SCS bus never share any byte-order state.
 """
 
@@ -267,3 +267,16 @@ def scan(buf: bytes | bytearray, kind: str = "status") -> tuple[int, ParseResult
     if kind == "status" and frame[4] & 0x80:
         return 1, CorruptPacket(frame, "ERR byte has bit 7 set")
     return total, _to_packet(frame, kind)
+
+
+# --- the framing interface every wire module offers (see servoflow.drivers.families) ----
+
+
+def find_packet(buf: bytes | bytearray, kind: str, max_length: int) -> tuple[int, ParseResult | None]:
+    """:func:`scan` behind the common signature; ``max_length`` is moot (LEN is one byte)."""
+    return scan(buf, kind)
+
+
+def decode_frame(frame: bytes, kind: str) -> Instruction | Status:
+    """:func:`decode` behind the common signature."""
+    return decode(frame, kind)

@@ -1,8 +1,8 @@
 """MockBus: the bus interface in-process, without bytes, for fast tests of the control loop.
 
-Each servo is an :class:`~servoflow.drivers.emulator.EmulatedServo` -- the same control
+Each servo is an :class:`~servoflow.drivers.sim.emulator.EmulatedServo` -- the same control
 table, register semantics (torque, EEPROM access rules, hardware-error shutdown) and
-:class:`~servoflow.drivers.motion.ServoMotion` physics as the byte-level emulator -- but the
+:class:`~servoflow.drivers.sim.motion.ServoMotion` physics as the byte-level emulator -- but the
 hooks call it directly instead of encoding packets. Everything above the hooks (id and value
 checks, register encoding, status-error decoding, statistics) is the shared :class:`Bus`
 code, so MockBus behaves like the real drivers in all but timing.
@@ -23,10 +23,11 @@ from types import MappingProxyType
 from typing import Any, ClassVar
 
 from servoflow.drivers.bus import Bus
-from servoflow.drivers.emulator.firmware import Firmware, firmware_for
-from servoflow.drivers.emulator.servo import EmulatedServo, Outcome
+from servoflow.drivers.sim.emulator.firmware import Firmware, firmware_for
+from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome
 from servoflow.drivers.errors import BusTimeout, PortGone
-from servoflow.drivers.tables import Model, get_model
+from servoflow.drivers.families import family as family_entry
+from servoflow.drivers.control_table import Model, get_model
 
 
 @dataclass(frozen=True)
@@ -61,16 +62,18 @@ class MockBus(Bus):
             family = first.family if isinstance(first, Model) else "dynamixel2"
         self.family = family  # type: ignore[misc]  # per instance: one class for every family
         super().__init__(clock=clock, **kwargs)
-        self.has_broadcast_ping = family in ("dynamixel2", "feetech-sts")  # type: ignore[misc]
-        self.has_reboot = family == "dynamixel2"  # type: ignore[misc]
-        self.unlock_eeprom = family.startswith("feetech")  # type: ignore[misc]
+        driver = family_entry(family).bus_class  # the real driver's instruction support
+        self.has_broadcast_ping = driver.has_broadcast_ping  # type: ignore[misc]
+        self.has_reboot = driver.has_reboot  # type: ignore[misc]
+        self.unlock_eeprom = driver.unlock_eeprom  # type: ignore[misc]
         self._firmware: Firmware = firmware_for(family)
         self._servos: dict[int, EmulatedServo] = {}
         now = clock()
         for servo_id, model in pairs:
             self._check_id(servo_id)
             m = get_model(model, family) if isinstance(model, str) else model
-            servo = EmulatedServo(m, servo_id, rng_seed=seed * 1009 + servo_id, clock_start=now)
+            servo = EmulatedServo(m, servo_id, rng_seed=seed * 1009 + servo_id, clock_start=now,
+                                  rules=self._firmware.rules)
             self._servos[servo_id] = servo
             self.set_model(servo_id, m)
         for servo_id, ticks in (positions or {}).items():

@@ -15,7 +15,7 @@ of a real adapter, another emulator's link, a file -- is refused and left alone.
 exception is a dangling link into ``/dev/pts`` (an emulator that was killed left it; its pty
 is gone). Only the link this object made is removed, checked by its inode and its target.
 
-The emulator takes no port lock (:mod:`servoflow.drivers.portlock`): it is the adapter, not
+The emulator takes no port lock (:mod:`servoflow.drivers.protocols.portlock`): it is the adapter, not
 a client, and its clients lock the port among themselves.
 """
 from __future__ import annotations
@@ -28,6 +28,8 @@ import termios
 import tty
 from pathlib import Path
 
+from servoflow.drivers.errors import ServoflowError
+
 log = logging.getLogger(__name__)
 
 # struct termios2 (asm-generic/termbits.h): 4 tcflag_t, c_line, c_cc[19], c_ispeed, c_ospeed
@@ -38,7 +40,7 @@ _TERMIOS2_INTS = 11
 _OSPEED_INDEX = 10
 
 
-class LinkInUse(FileExistsError):
+class LinkInUse(ServoflowError, FileExistsError):
     """Something exists at the link path; the emulator does not replace it."""
 
 
