@@ -90,7 +90,7 @@ def emulated(case: Case, ids: list[int], mode: str, silent: int | None = None) -
         return
     with tempfile.TemporaryDirectory(prefix="servoflow-bench-") as tmp:
         link = Path(tmp) / "bus"
-        cmd = [sys.executable, "-c", "import sys; from servoflow.daemon.cli import main; sys.exit(main())",
+        cmd = [sys.executable, "-c", "import sys; from servoflow.daemon.cli.main import main; sys.exit(main())",
                "sim", "--link", str(link), "--protocol", case.family]
         cmd += [a for i in ids for a in ("--servo", f"{i}:{case.model}")]
         cmd += ["--silent", str(silent)] if silent is not None else []

@@ -29,8 +29,8 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from servoflow.daemon.follower import SecondOrderFollower
-from servoflow.daemon.stream import TargetShaper
+from servoflow.daemon.motion.follower import SecondOrderFollower
+from servoflow.daemon.motion.shaper import TargetShaper
 
 JOINTS = (1, 6, 32, 256)
 LOOP_T = 0.002

@@ -41,15 +41,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from servoflow.daemon.forkserver import without_blas_threads
+from servoflow.daemon.workers.forkserver import without_blas_threads
 
 without_blas_threads()      # as the servoflow command does: the daemon's fork server is forked
 import numpy as np  # noqa: E402
 
 from servoflow.config.schema import BusConfig, DaemonConfig, InputConfig, JointConfig, RobotConfig
-from servoflow.daemon.clock import RealClock, set_thread_realtime
-from servoflow.daemon.demo_cmd import EmulatorProcess
-from servoflow.daemon.runtime import Daemon
+from servoflow.daemon.base.clock import RealClock, set_thread_realtime
+from servoflow.daemon.cli.demo_cmd import EmulatorProcess
+from servoflow.daemon.service.runtime import Daemon
 
 SEND_HZ = 100.0
 EMULATOR_PRIORITY = 20     # above the daemon's loop (10) and workers (9): servos are not preempted

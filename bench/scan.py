@@ -19,7 +19,7 @@ import statistics
 import time
 from collections.abc import Callable
 
-from servoflow.daemon.cli import build_parser
+from servoflow.daemon.cli.main import build_parser
 from servoflow.drivers import scan_cmd
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.emulator import EmulatedBus

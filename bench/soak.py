@@ -11,7 +11,7 @@ Reported:
   sampled every ``--sample`` seconds: after warm-up, at the end,
   the growth between them and the slope of a least-squares line through all samples after
   warm-up (MB per hour) -- a leak shows as a steady slope, allocator noise does not;
-* watchdog: the daemon's own health predicate (:class:`servoflow.daemon.notify.LoopHealth`:
+* watchdog: the daemon's own health predicate (:class:`servoflow.daemon.service.notify.LoopHealth`:
   deadlines met, bus workers making progress) is evaluated at half of ``--watchdog``
   seconds exactly as under systemd; *misses* counts the intervals in which systemd would
   not have received WATCHDOG=1 in time (and would have killed the service), *withheld*
@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from servoflow.daemon.forkserver import without_blas_threads
+from servoflow.daemon.workers.forkserver import without_blas_threads
 
 without_blas_threads()      # as the servoflow command does: the daemon's fork server is forked
 import numpy as np  # noqa: E402
@@ -47,9 +47,9 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from loop import daemon_memory_mb, free_udp_port, robot_config, smaps_mb  # noqa: E402  (bench/loop.py: the same robot)
 
-from servoflow.daemon.demo_cmd import EmulatorProcess  # noqa: E402
-from servoflow.daemon.notify import LoopHealth, Notifier, Watchdog  # noqa: E402
-from servoflow.daemon.runtime import Daemon  # noqa: E402
+from servoflow.daemon.cli.demo_cmd import EmulatorProcess  # noqa: E402
+from servoflow.daemon.service.notify import LoopHealth, Notifier, Watchdog  # noqa: E402
+from servoflow.daemon.service.runtime import Daemon  # noqa: E402
 
 SEND_HZ = 100.0
 

@@ -25,7 +25,7 @@ from servoflow.config.schema import RobotConfig
 from servoflow.drivers import tables
 from servoflow.drivers.units import JointUnits
 
-# The follower's integrators (servoflow.daemon.follower.SecondOrderFollower.INTEGRATORS);
+# The follower's integrators (servoflow.daemon.motion.follower.SecondOrderFollower.INTEGRATORS);
 # listed here so that loading a config never imports the daemon. tests/test_config.py
 # checks the two lists agree.
 INTEGRATORS: tuple[str, ...] = ("exact", "pole-matching", "semi-implicit", "backward-euler")

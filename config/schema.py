@@ -64,7 +64,7 @@ class DaemonConfig:
     units: str = "deg"
     control_socket: str = DEFAULT_CONTROL_SOCKET
     stale_after: float = 0.5
-    # How a target stream slower than the loop feeds the follower (servoflow.daemon.stream):
+    # How a target stream slower than the loop feeds the follower (servoflow.daemon.motion.shaper):
     # "extrapolate" adds no latency, "interpolate" trades one input period for smoothness.
     target_mode: str = "extrapolate"
     # One vectorised follower serves the whole robot, so the integrator is robot-wide.
@@ -95,7 +95,7 @@ class BusConfig:
     feedback_hz: float = 50.0
     # "process": the bus's worker runs in a forked process of its own (no interpreter lock
     # shared with the control loop, about 12 MB more memory); "thread": in the daemon's process; "auto":
-    # a process from PROCESS_WORKER_HZ up (daemon/bus_process.py, docs/design/threads-and-processes.md).
+    # a process from PROCESS_WORKER_HZ up (daemon/workers/process.py, docs/design/threads-and-processes.md).
     worker: str = "auto"
     # A port URL that reaches another machine (socket://, rfc2217://) must say so explicitly.
     allow_remote: bool = False

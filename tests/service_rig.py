@@ -16,10 +16,10 @@ import numpy as np
 from servoflow.config.schema import (
     BusConfig, DaemonConfig, JointConfig, RobotConfig, SafetyConfig, TemperatureLimits, VoltageLimits,
 )
-from servoflow.daemon.clock import Jitter, SimClock
-from servoflow.daemon.loop import ControlLoop
-from servoflow.daemon.safety import SafetySupervisor
-from servoflow.daemon.targets import TargetInbox, TargetMessage, TargetSchema
+from servoflow.daemon.base.clock import Jitter, SimClock
+from servoflow.daemon.loop.loop import ControlLoop
+from servoflow.daemon.service.safety import SafetySupervisor
+from servoflow.daemon.loop.targets import TargetInbox, TargetMessage, TargetSchema
 from servoflow.drivers.mock import MockBus
 
 MODEL = "XL430-W250"

@@ -22,7 +22,7 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 
 from servoflow.config.schema import InputConfig
 from servoflow.daemon.inputs import InputManager, LineFramer, parse_osc_packet
-from servoflow.daemon.targets import (
+from servoflow.daemon.loop.targets import (
     ErrorCode,
     InputError,
     TargetInbox,

@@ -14,7 +14,7 @@ import serial
 from servoflow.config import load_config, parse_config
 from servoflow.config.edit import create_file_atomically
 from servoflow.config.generate import ScannedServo, generate_config, joint_limits, stable_port, suggest_rate
-from servoflow.daemon.bringup import (
+from servoflow.daemon.cli.bringup import (
     BringupError,
     daemon_listening,
     eeprom_rules,

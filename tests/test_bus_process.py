@@ -1,4 +1,4 @@
-"""Bus workers in processes of their own (daemon/bus_process.py), on the emulator.
+"""Bus workers in processes of their own (daemon/workers/process.py), on the emulator.
 
 The daemon opens the demo robot's two buses (Dynamixel 2.0 arm, Feetech STS head) and works
 each from a child process; the emulator serves the pseudo-terminals from this process. What
@@ -26,13 +26,13 @@ import pytest
 
 from servoflow.config.loader import ConfigError, load_config
 from servoflow.config.schema import InputConfig
-from servoflow.daemon.bus_process import GoalPoster, ProcessBusWorker, unpack_error, _pack_error
-from servoflow.daemon.bus_worker import BusWorker
-from servoflow.daemon.cli import main as cli_main
-from servoflow.daemon.control import request
-from servoflow.daemon.demo_cmd import demo_config_path
-from servoflow.daemon.loop import uses_process
-from servoflow.daemon.runtime import Daemon
+from servoflow.daemon.workers.process import GoalPoster, ProcessBusWorker, unpack_error, _pack_error
+from servoflow.daemon.workers.thread import BusWorker
+from servoflow.daemon.cli.main import main as cli_main
+from servoflow.daemon.service.control_socket import request
+from servoflow.daemon.cli.demo_cmd import demo_config_path
+from servoflow.daemon.loop.loop import uses_process
+from servoflow.daemon.service.runtime import Daemon
 from servoflow.drivers.emulator import EmulatedRobot
 from servoflow.drivers.errors import BusTimeout, ServoHardwareError
 from servoflow.drivers.units import JointUnits
@@ -144,7 +144,7 @@ def test_a_lock_another_thread_holds_at_the_launch_is_free_in_the_child(
     holder = threading.Thread(target=hold, daemon=True)
     with EmulatedRobot(cfg).start():
         b = cfg.buses[0]
-        from servoflow.daemon.bus_process import BusSpec
+        from servoflow.daemon.workers.process import BusSpec
         ids = [j.id for j in cfg.joints_on(b.name)]
         w = ProcessBusWorker(b.name, BusSpec(b.protocol, b.port, b.baudrate,
                                              models={j.id: j.model for j in cfg.joints_on(b.name)}),
@@ -243,7 +243,7 @@ def test_a_stuck_child_never_blocks_the_loop_and_the_daemon_ending_ends_it(tmp_p
     cfg = replace(base, buses=tuple(replace(b, port=str(tmp_path / b.name)) for b in base.buses))
     with EmulatedRobot(cfg).start():
         b = cfg.buses[0]
-        from servoflow.daemon.bus_process import BusSpec
+        from servoflow.daemon.workers.process import BusSpec
         ids = [j.id for j in cfg.joints_on(b.name)]
         models = {j.id: j.model for j in cfg.joints_on(b.name)}
         w = ProcessBusWorker(b.name, BusSpec(b.protocol, b.port, b.baudrate, models=models), ids,
@@ -275,7 +275,7 @@ def test_a_stuck_child_never_blocks_the_loop_and_the_daemon_ending_ends_it(tmp_p
 
 
 def test_a_child_that_cannot_open_its_port_fails_the_start(tmp_path: Path) -> None:
-    from servoflow.daemon.bus_process import BusSpec
+    from servoflow.daemon.workers.process import BusSpec
     w = ProcessBusWorker("arm", BusSpec("dynamixel2", str(tmp_path / "nothing-here"), 1_000_000), [1],
                          feedback_hz=50.0, period=0.005)
     w.launch()

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from servoflow.daemon.bus_worker import BusWorker, ReadCost
+from servoflow.daemon.workers.thread import BusWorker, ReadCost
 from servoflow.drivers.bus import PositionRead
 
 PERIOD = 0.002

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from servoflow.config import load_config
-from servoflow.daemon import cli
-from servoflow.daemon.calibrate_cmd import Session, Track
+from servoflow.daemon.cli import main as cli
+from servoflow.daemon.cli.calibrate_cmd import Session, Track
 from servoflow.drivers.emulator import EmulatedBus
 from servoflow.drivers.tables import get_model
 from servoflow.drivers.units import JointUnits
@@ -294,7 +294,7 @@ def test_a_range_across_the_wrap_point_is_refused() -> None:
     session.refresh()
     assert track.wrapped
     session.handle("")
-    from servoflow.daemon.calibrate_cmd import calibration
+    from servoflow.daemon.cli.calibrate_cmd import calibration
 
     with pytest.raises(ValueError, match="crosses the servo's 0/4095 tick"):
         calibration(track, "deg", 1.0)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from servoflow.config import example_config
-from servoflow.daemon.cli import main
+from servoflow.daemon.cli.main import main
 
 from test_config_files import ROBOT as ONE_JOINT
 

@@ -558,7 +558,7 @@ def test_parse_bind_and_loopback_helpers() -> None:
 
 
 def test_integrators_match_the_follower() -> None:
-    follower = pytest.importorskip("servoflow.daemon.follower")
+    follower = pytest.importorskip("servoflow.daemon.motion.follower")
     assert set(loader.INTEGRATORS) == set(follower.SecondOrderFollower.INTEGRATORS)
 
 

@@ -127,7 +127,7 @@ def test_save_refuses_a_device(tmp_path: Path) -> None:
 
 
 def test_reload_refuses_an_oversized_file_and_keeps_running(tmp_path: Path) -> None:
-    from servoflow.daemon.reload import Reloader
+    from servoflow.daemon.service.reload import Reloader
     from service_rig import ROBOT_TOML, rig_for
 
     path = robot(tmp_path, ROBOT_TOML)
@@ -251,7 +251,8 @@ def test_run_logs_the_remote_url_warning(tmp_path: Path, monkeypatch: pytest.Mon
     """`run` warns at start for URLs it will connect to (inputs warn for their own binds)."""
     import argparse
 
-    from servoflow.daemon import run_cmd, runtime
+    from servoflow.daemon.cli import run_cmd
+    from servoflow.daemon.service import runtime
 
     path = robot(tmp_path, doc_with(bus={"port": "socket://10.9.8.7:7000", "allow_remote": True}))
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from servoflow.daemon.control import (
+from servoflow.daemon.service.control_socket import (
     MAX_CLIENTS,
     MAX_REQUEST_BYTES,
     ControlError,
@@ -265,8 +265,8 @@ def test_daemon_status_and_set_over_the_socket(tmp_path: Path) -> None:
     import time
 
     from servoflow.config.schema import BusConfig, DaemonConfig, InputConfig, JointConfig, RobotConfig
-    from servoflow.daemon.runtime import Daemon
-    from servoflow.daemon.status_cmd import render_status
+    from servoflow.daemon.service.runtime import Daemon
+    from servoflow.daemon.cli.status_cmd import render_status
     from servoflow.drivers.mock import MockBus
 
     cfg = RobotConfig(
@@ -320,7 +320,7 @@ def test_daemon_status_and_set_over_the_socket(tmp_path: Path) -> None:
 
 def test_daemon_start_failure_cleans_up(tmp_path: Path) -> None:
     from servoflow.config.schema import BusConfig, DaemonConfig, InputConfig, JointConfig, RobotConfig
-    from servoflow.daemon.runtime import Daemon
+    from servoflow.daemon.service.runtime import Daemon
     from servoflow.drivers.errors import PortError
 
     cfg = RobotConfig(
@@ -340,7 +340,7 @@ def test_daemon_start_failure_cleans_up(tmp_path: Path) -> None:
 
 
 def test_cli_run_and_status_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from servoflow.daemon.cli import main
+    from servoflow.daemon.cli.main import main
 
     bad = tmp_path / "robot.toml"
     bad.write_text("[daemon]\nrate_hz = -5\n")
@@ -351,7 +351,7 @@ def test_cli_run_and_status_errors(tmp_path: Path, capsys: pytest.CaptureFixture
 
 
 def test_render_status_shows_states_faults_and_a_daemon_starting() -> None:
-    from servoflow.daemon.status_cmd import render_status
+    from servoflow.daemon.cli.status_cmd import render_status
 
     status = {
         "state": "running", "pid": 1, "uptime_s": 3.0, "units": "deg",

@@ -137,7 +137,7 @@ def test_sim_handles_a_stop_signal_sent_right_after_start(tmp_path: Path, signum
 def test_sim_run_stops_when_a_signal_comes_while_the_buses_start(tmp_path: Path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
     """In-process: SIGTERM during the first bus's start; the second is never started and
     the first one's link is removed."""
-    from servoflow.daemon.cli import build_parser
+    from servoflow.daemon.cli.main import build_parser
     from servoflow.drivers import sim_cmd
     from servoflow.drivers.emulator import EmulatedBus
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 from servoflow.config.loader import load_config
-from servoflow.daemon import cli
-from servoflow.daemon.demo_cmd import demo_config_path
+from servoflow.daemon.cli import main as cli
+from servoflow.daemon.cli.demo_cmd import demo_config_path
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.emulator import EmulatedBus, EmulatedRobot, LinkInUse
 

@@ -8,7 +8,7 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from servoflow.daemon.follower import SecondOrderFollower, critical_timestep, step_metrics, step_response
+from servoflow.daemon.motion.follower import SecondOrderFollower, critical_timestep, step_metrics, step_response
 
 INTEGRATORS = SecondOrderFollower.INTEGRATORS
 # zeta values that stress every closed-form branch and the seams between them

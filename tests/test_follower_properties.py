@@ -25,7 +25,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servoflow.daemon.follower import SecondOrderFollower
+from servoflow.daemon.motion.follower import SecondOrderFollower
 
 # the claim of docs/design/follower.md, "Stability facts" (and preview's warning) is what these tests hold it to
 JITTER_SAFE = SecondOrderFollower.JITTER_SAFE

@@ -1,4 +1,4 @@
-"""The fork server (daemon/forkserver.py): what it does beyond forking, on the emulator.
+"""The fork server (daemon/workers/forkserver.py): what it does beyond forking, on the emulator.
 
 Bus workers are its children, not the daemon's: it must report their ends, kill them when
 asked, and take them with it when the daemon closes it or dies, while surviving the stop
@@ -20,10 +20,10 @@ from pathlib import Path
 import pytest
 
 from servoflow.config.loader import load_config
-from servoflow.daemon.bus_process import BusSpec, ProcessBusWorker
-from servoflow.daemon.control import DaemonNotRunning, request
-from servoflow.daemon.demo_cmd import EmulatorProcess, demo_config_path
-from servoflow.daemon.forkserver import ForkServer, ForkServerError
+from servoflow.daemon.workers.process import BusSpec, ProcessBusWorker
+from servoflow.daemon.service.control_socket import DaemonNotRunning, request
+from servoflow.daemon.cli.demo_cmd import EmulatorProcess, demo_config_path
+from servoflow.daemon.workers.forkserver import ForkServer, ForkServerError
 from servoflow.drivers.emulator import EmulatedRobot
 
 SERVOFLOW = str(Path(sys.executable).with_name("servoflow"))

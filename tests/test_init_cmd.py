@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from servoflow.config import load_config
-from servoflow.daemon import cli
-from servoflow.daemon.init_cmd import one_bus
+from servoflow.daemon.cli import main as cli
+from servoflow.daemon.cli.init_cmd import one_bus
 from servoflow.drivers.bus import PingInfo
 from servoflow.drivers.emulator import EmulatedBus
 from servoflow.drivers.scan_cmd import Found

@@ -24,15 +24,9 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.udp_client import SimpleUDPClient
 
 from servoflow.config.schema import InputConfig
-from servoflow.daemon.inputs import (
-    InputManager,
-    InputStartError,
-    LineFramer,
-    RateLimitedLog,
-    SourceLimiter,
-    TokenBucket,
-)
-from servoflow.daemon.targets import ErrorCode, TargetInbox, TargetSchema, parse_json_message
+from servoflow.daemon.base.ratelimit import RateLimitedLog, SourceLimiter, TokenBucket
+from servoflow.daemon.inputs import InputManager, InputStartError, LineFramer
+from servoflow.daemon.loop.targets import ErrorCode, TargetInbox, TargetSchema, parse_json_message
 
 HEAD = ("neck_yaw", "neck_pitch", "neck_roll")
 

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from servoflow.daemon.jsondepth import MAX_DEPTH, TooDeep, check_depth
+from servoflow.daemon.loop.jsondepth import MAX_DEPTH, TooDeep, check_depth
 
 
 def reference_depth(text: str) -> int:

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from servoflow.config.schema import BusConfig, DaemonConfig, JointConfig, RobotConfig
-from servoflow.daemon.clock import SimClock
-from servoflow.daemon.loop import ControlLoop
-from servoflow.daemon.safety import SafetySupervisor
-from servoflow.daemon.targets import TargetInbox, TargetMessage, TargetSchema
+from servoflow.daemon.base.clock import SimClock
+from servoflow.daemon.loop.loop import ControlLoop
+from servoflow.daemon.service.safety import SafetySupervisor
+from servoflow.daemon.loop.targets import TargetInbox, TargetMessage, TargetSchema
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.emulator import EmulatedRobot
 

@@ -13,7 +13,7 @@ import pytest
 
 from servoflow.config.loader import ConfigError, load_config
 from servoflow.config.schema import DEFAULT_APPROACH_DEG_S
-from servoflow.daemon.targets import TargetMessage
+from servoflow.daemon.loop.targets import TargetMessage
 
 from service_rig import ROBOT_TOML, Rig, joint, make_rig, rig_for
 
@@ -211,8 +211,8 @@ def test_braking_into_a_limit_under_tick_jitter() -> None:
     ``a (T_prev + T) / 2`` where the tick allows ``a T``. The brake plans with BRAKE_SHARE of
     the cap, which covers a tick up to 22 % shorter than its predecessor; beyond that the
     excess is exactly that ratio, and no more (no wind-up, no clamp stop at the limit)."""
-    from servoflow.daemon.clock import Jitter
-    from servoflow.daemon.loop import BRAKE_SHARE
+    from servoflow.daemon.base.clock import Jitter
+    from servoflow.daemon.loop.loop import BRAKE_SHARE
 
     shortest = 1.0
     for seed in range(3):
@@ -255,7 +255,7 @@ def test_approach_velocity_is_validated_and_applies_live(tmp_path: Path) -> None
     diff = diff_configs(cfg, load_config(path))
     assert [c.key for c in diff.live] == ["joint 'shoulder'.approach_velocity"] and not diff.restart
     # applied by a reload, and used by the next limits that close in
-    from servoflow.daemon.reload import Reloader
+    from servoflow.daemon.service.reload import Reloader
     from test_reload import reload
 
     rig = rig_for(cfg)

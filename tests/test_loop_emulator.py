@@ -21,11 +21,11 @@ from pythonosc.udp_client import SimpleUDPClient
 
 from servoflow.config.loader import load_config
 from servoflow.config.schema import InputConfig
-from servoflow.daemon.control import request
-from servoflow.daemon.demo_cmd import demo_config_path
-from servoflow.daemon.orientation import euler_to_quat
-from servoflow.daemon.runtime import Daemon
-from servoflow.daemon.targets import InputError, parse_json_message
+from servoflow.daemon.service.control_socket import request
+from servoflow.daemon.cli.demo_cmd import demo_config_path
+from servoflow.daemon.motion.orientation import euler_to_quat
+from servoflow.daemon.service.runtime import Daemon
+from servoflow.daemon.loop.targets import InputError, parse_json_message
 from servoflow.drivers.emulator import EmulatedRobot
 from servoflow.drivers.units import JointUnits
 
@@ -202,7 +202,7 @@ def test_status_reports_buses_and_latency(robot: Robot) -> None:
 def test_demo_command_runs_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import argparse
 
-    from servoflow.daemon import demo_cmd
+    from servoflow.daemon.cli import demo_cmd
 
     text = demo_config_path().read_text()
     text = text.replace("/tmp/servoflow-demo", str(tmp_path))

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from servoflow.config.schema import BusConfig, DaemonConfig, GroupConfig, JointConfig, RobotConfig
-from servoflow.daemon.clock import Jitter, RealClock, SimClock
-from servoflow.daemon.gcpolicy import GcPolicy
-from servoflow.daemon.loop import ControlLoop, StartupError
-from servoflow.daemon.orientation import euler_to_quat
-from servoflow.daemon.targets import TargetInbox, TargetMessage, TargetSchema
+from servoflow.daemon.base.clock import Jitter, RealClock, SimClock
+from servoflow.daemon.loop.gcpolicy import GcPolicy
+from servoflow.daemon.loop.loop import ControlLoop, StartupError
+from servoflow.daemon.motion.orientation import euler_to_quat
+from servoflow.daemon.loop.targets import TargetInbox, TargetMessage, TargetSchema
 from servoflow.drivers.mock import MockBus
 from servoflow.drivers.tables import get_model
 from servoflow.drivers.units import JointUnits
@@ -480,7 +480,7 @@ def test_replace_keeps_config_frozen() -> None:
 
 
 def test_mailbox_latest_wins_and_keeps_the_older_input_stamp() -> None:
-    from servoflow.daemon.bus_worker import GoalMailbox
+    from servoflow.daemon.workers.thread import GoalMailbox
 
     box = GoalMailbox(2)
     goals, active = np.zeros(2, dtype=np.int64), np.zeros(2, dtype=bool)
@@ -575,7 +575,7 @@ def test_set_limits_and_caps_live() -> None:
 # -- socket inputs served by the loop thread ----------------------------------------------------
 
 def test_input_pass_runs_before_targets_are_taken_and_cannot_stop_the_loop() -> None:
-    from servoflow.daemon.loop import INPUT_PASS_SHARE, inputs_in_loop
+    from servoflow.daemon.loop.loop import INPUT_PASS_SHARE, inputs_in_loop
 
     rig = make_rig((joint("a0", 1),), rate=1000.0)
     rig.loop.start()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from servoflow.daemon.notify import LoopHealth, Notifier, Watchdog, monotonic_usec
+from servoflow.daemon.service.notify import LoopHealth, Notifier, Watchdog, monotonic_usec
 
 
 def receiver(address: str | bytes) -> socket.socket:
@@ -201,7 +201,7 @@ def test_degenerate_addresses_do_not_raise(value: str) -> None:
 
 def test_daemon_reports_to_systemd_and_status(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """In-process daemon on MockBus: READY with a STATUS line, joint states in `status`."""
-    from servoflow.daemon.runtime import Daemon
+    from servoflow.daemon.service.runtime import Daemon
     from servoflow.drivers.mock import MockBus
 
     from service_rig import DaemonThread, config, joint

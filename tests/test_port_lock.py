@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from servoflow.daemon import cli
-from servoflow.daemon.control import request
-from servoflow.daemon.demo_cmd import demo_config_path
+from servoflow.daemon.cli import main as cli
+from servoflow.daemon.service.control_socket import request
+from servoflow.daemon.cli.demo_cmd import demo_config_path
 from servoflow.drivers import portlock
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.emulator import EmulatedBus, EmulatedRobot

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from servoflow.daemon.cli import main
-from servoflow.daemon.follower import SecondOrderFollower, critical_timestep
-from servoflow.daemon.preview_cmd import time_axis
-from servoflow.daemon.response import step_metrics
+from servoflow.daemon.cli.main import main
+from servoflow.daemon.motion.follower import SecondOrderFollower, critical_timestep
+from servoflow.daemon.cli.preview_cmd import time_axis
+from servoflow.daemon.motion.response import step_metrics
 
 
 def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:

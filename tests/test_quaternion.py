@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servoflow.daemon import quaternion as quat
-from servoflow.daemon.follower import QuaternionFollower, SecondOrderFollower
+from servoflow.daemon.motion import quaternion as quat
+from servoflow.daemon.motion.follower import QuaternionFollower, SecondOrderFollower
 
 METHODS = QuaternionFollower.METHODS
 

@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from servoflow.daemon import cli, termplot
-from servoflow.daemon.targets import TargetMessage
-from servoflow.daemon.trace import CSV_HEADER, JointTrace, measure_step, read_csv, tracking
-from servoflow.daemon.tuning_service import TraceRing
+from servoflow.daemon.cli import main as cli
+from servoflow.daemon.cli import termplot
+from servoflow.daemon.loop.targets import TargetMessage
+from servoflow.daemon.cli.trace import CSV_HEADER, JointTrace, measure_step, read_csv, tracking
+from servoflow.daemon.service.tuning import TraceRing
 
 from tune_daemon import TuneRobot, robot  # noqa: F401 (robot is a fixture)
 
@@ -109,7 +110,7 @@ def test_tracking_finds_the_lag_of_a_delayed_servo() -> None:
 
 
 def test_measure_step_matches_known_curve() -> None:
-    from servoflow.daemon.response import step_metrics, step_response
+    from servoflow.daemon.motion.response import step_metrics, step_response
 
     t = np.arange(-0.1, 1.5, 0.001)
     y = 5.0 + 10.0 * step_response(3.0, 0.4, 0.0, t)

@@ -11,7 +11,7 @@ import pytest
 
 from servoflow.config.loader import load_config
 from servoflow.config.schema import DEFAULT_APPROACH_DEG_S
-from servoflow.daemon.reload import ReloadOutcome, Reloader
+from servoflow.daemon.service.reload import ReloadOutcome, Reloader
 
 from service_rig import ROBOT_TOML, Rig, max_goal_step, rig_for
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from servoflow.config.schema import SafetyConfig, TemperatureLimits, VoltageLimits
-from servoflow.daemon.control import ControlError
-from servoflow.daemon.reboot_cmd import handle_reboot
-from servoflow.daemon.safety import (
+from servoflow.daemon.service.control_socket import ControlError
+from servoflow.daemon.cli.reboot_cmd import handle_reboot
+from servoflow.daemon.service.safety import (
     FAULTED, LIMITED, OFFLINE, OK, check_temperature, check_voltage, park_settled, stale_park_due,
     stop_plan, threshold_cleared,
 )
@@ -304,7 +304,7 @@ def test_one_bogus_temperature_reading_does_not_limit() -> None:
 
 
 def test_reboot_of_a_servo_that_never_comes_back(monkeypatch: pytest.MonkeyPatch) -> None:
-    from servoflow.daemon import reboot_cmd
+    from servoflow.daemon.cli import reboot_cmd
 
     monkeypatch.setattr(reboot_cmd, "REBOOT_WAIT", 0.3)
     rig = make_rig(TWO)

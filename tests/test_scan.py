@@ -8,7 +8,7 @@ import io
 import pytest
 import serial
 
-from servoflow.daemon.cli import build_parser
+from servoflow.daemon.cli.main import build_parser
 from servoflow.drivers import scan_cmd
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.emulator import EmulatedBus

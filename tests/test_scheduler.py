@@ -8,9 +8,9 @@ import threading
 import numpy as np
 import pytest
 
-from servoflow.daemon.clock import Jitter, RealClock, SimClock
-from servoflow.daemon.latency import LatencyStats
-from servoflow.daemon.scheduler import Scheduler
+from servoflow.daemon.base.clock import Jitter, RealClock, SimClock
+from servoflow.daemon.base.latency import LatencyStats
+from servoflow.daemon.loop.scheduler import Scheduler
 
 
 def test_no_drift_under_jitter() -> None:
@@ -169,7 +169,7 @@ def test_real_clock_realtime_thread_is_released_and_not_inherited() -> None:
 
 
 def test_windowed_latency_reports_the_last_complete_window() -> None:
-    from servoflow.daemon.latency import WindowedLatency
+    from servoflow.daemon.base.latency import WindowedLatency
 
     w = WindowedLatency(10.0)
     for k in range(100):

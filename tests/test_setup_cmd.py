@@ -6,7 +6,7 @@ from pathlib import Path
 
 from test_bringup import assert_lock_sequence, host_writes
 
-from servoflow.daemon import cli
+from servoflow.daemon.cli import main as cli
 from servoflow.drivers.emulator import EmulatedBus
 
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from servoflow.daemon.follower import SecondOrderFollower
-from servoflow.daemon.stream import TargetShaper
+from servoflow.daemon.motion.follower import SecondOrderFollower
+from servoflow.daemon.motion.shaper import TargetShaper
 
 F, ZETA, R = 2.0, 0.5, 2.0
 W = 2.0 * math.pi * F

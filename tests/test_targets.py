@@ -17,7 +17,7 @@ from servoflow.config.schema import (
     JointConfig,
     RobotConfig,
 )
-from servoflow.daemon.targets import (
+from servoflow.daemon.loop.targets import (
     ErrorCode,
     InputError,
     TargetInbox,

@@ -5,7 +5,7 @@ import io
 
 import pytest
 
-from servoflow.daemon.termplot import Series, can_encode, format_tick, nice_ticks, plot, wants_color
+from servoflow.daemon.cli.termplot import Series, can_encode, format_tick, nice_ticks, plot, wants_color
 
 DIAGONAL = (
     "1.0 ┤              ⢀⡠⠤⠒⠉\n"

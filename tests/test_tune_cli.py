@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from servoflow.config.loader import load_config
-from servoflow.daemon import cli
-from servoflow.daemon.presets import PRESETS, Params, checked
-from servoflow.daemon.targets import TargetMessage
+from servoflow.daemon.cli import main as cli
+from servoflow.daemon.motion.params import PRESETS, Params, checked
+from servoflow.daemon.loop.targets import TargetMessage
 
 from tune_daemon import TuneRobot, robot  # noqa: F401 (robot is a fixture)
 
@@ -209,8 +209,8 @@ def test_trace_command_is_bounded_and_validated(robot: TuneRobot) -> None:
 def test_step_trace_starts_just_before_the_step(robot: TuneRobot) -> None:
     """Whether or not the trace was recording before, the step's trace holds about a
     quarter second of rest before the step and nothing from an earlier session."""
-    from servoflow.daemon.control_client import ControlClient
-    from servoflow.daemon.tune_cmd import run_step
+    from servoflow.daemon.cli.control_client import ControlClient
+    from servoflow.daemon.cli.tune_cmd import run_step
 
     result = run_step(ControlClient(robot.socket), "neck_roll", 5.0, 0.3)
     assert 0.2 <= result.out_at <= 0.32

@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 
 from servoflow.config.loader import load_config
-from servoflow.daemon.control_client import ControlClient
-from servoflow.daemon.presets import PRESETS, Params
-from servoflow.daemon.tune_cmd import save_params
-from servoflow.daemon.tune_ui import TuneUI, decode_keys, default_step, nudge
+from servoflow.daemon.cli.control_client import ControlClient
+from servoflow.daemon.motion.params import PRESETS, Params
+from servoflow.daemon.cli.tune_cmd import save_params
+from servoflow.daemon.cli.tune_ui import TuneUI, decode_keys, default_step, nudge
 
 from tune_daemon import TuneRobot, robot  # noqa: F401 (robot is a fixture)
 

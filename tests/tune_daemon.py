@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from servoflow.config.loader import load_config
-from servoflow.daemon.control import request
-from servoflow.daemon.demo_cmd import demo_config_path
-from servoflow.daemon.runtime import Daemon
+from servoflow.daemon.service.control_socket import request
+from servoflow.daemon.cli.demo_cmd import demo_config_path
+from servoflow.daemon.service.runtime import Daemon
 from servoflow.drivers.emulator import EmulatedRobot
 
 from service_rig import DaemonThread

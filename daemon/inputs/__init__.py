@@ -11,12 +11,11 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-# Imported on first use (PEP 562): a bus worker process needs only the rate-limited log and
-# should not pay for every transport and the config stack.
+# Imported on first use (PEP 562): the control socket needs only the line framer and should
+# not pay for every transport. Rate limiting lives in servoflow.daemon.base.ratelimit.
 _WHERE = {
     "InputCounters": "common", "InputStartError": "common", "Intake": "common", "LineFramer": "common",
     "InputManager": "manager", "build_input": "manager", "parse_osc_packet": "osc",
-    "RateLimitedLog": "ratelimit", "SourceLimiter": "ratelimit", "TokenBucket": "ratelimit",
     "SerialInput": "serial_input", "StreamInput": "stream_server", "DatagramInput": "udp",
 }
 
@@ -30,6 +29,5 @@ def __getattr__(name: str) -> Any:
 
 __all__ = [
     "DatagramInput", "InputCounters", "InputManager", "InputStartError", "Intake", "LineFramer",
-    "RateLimitedLog", "SerialInput", "SourceLimiter", "StreamInput", "TokenBucket", "build_input",
-    "parse_osc_packet",
+    "SerialInput", "StreamInput", "build_input", "parse_osc_packet",
 ]

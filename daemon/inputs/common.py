@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from servoflow.config.schema import DEFAULT_MAX_MESSAGE_BYTES, InputConfig, parse_bind
-from servoflow.daemon.targets import (
+from servoflow.daemon.loop.targets import (
     ErrorCode,
     InputError,
     TargetInbox,
@@ -19,7 +19,7 @@ from servoflow.daemon.targets import (
     parse_json_message,
 )
 
-from .ratelimit import RateLimitedLog, SourceLimiter
+from ..base.ratelimit import RateLimitedLog, SourceLimiter
 
 log = logging.getLogger("servoflow.inputs")
 

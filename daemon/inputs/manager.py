@@ -18,11 +18,11 @@ from collections.abc import Iterable
 from typing import Any
 
 from servoflow.config.schema import DEFAULT_OSC_PREFIX, InputConfig
-from servoflow.daemon.targets import TargetInbox, TargetSchema
+from servoflow.daemon.loop.targets import TargetInbox, TargetSchema
 
 from .common import InputStartError, TimeFn, log, time_fn
 from .osc import parse_osc_packet
-from .ratelimit import TokenBucket
+from ..base.ratelimit import TokenBucket
 from .serial_input import SerialInput
 from .stream_server import StreamInput
 from .udp import DatagramInput

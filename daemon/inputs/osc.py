@@ -18,7 +18,7 @@ from typing import Any
 from pythonosc.parsing import osc_types
 
 from servoflow.config.schema import DEFAULT_OSC_PREFIX
-from servoflow.daemon.targets import (
+from servoflow.daemon.loop.targets import (
     DEFAULT_MAX_MESSAGE_BYTES,
     ErrorCode,
     InputError,

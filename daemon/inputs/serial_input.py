@@ -16,7 +16,7 @@ from typing import Any
 import serial
 
 from servoflow.config.schema import DEFAULT_SERIAL_INPUT_BAUD, InputConfig
-from servoflow.daemon.targets import TargetInbox, TargetSchema
+from servoflow.daemon.loop.targets import TargetInbox, TargetSchema
 
 from .common import Decoder, InputTransport, LineFramer, TimeFn, log
 

@@ -27,8 +27,8 @@ import struct
 from typing import Any
 
 from servoflow.config.schema import InputConfig
-from servoflow.daemon import socketfile
-from servoflow.daemon.targets import ErrorCode, InputError, TargetInbox, TargetSchema
+from servoflow.daemon.base import socketfile
+from servoflow.daemon.loop.targets import ErrorCode, InputError, TargetInbox, TargetSchema
 
 from .common import (
     Decoder,

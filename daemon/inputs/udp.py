@@ -7,7 +7,7 @@ import socket
 from typing import Any
 
 from servoflow.config.schema import InputConfig
-from servoflow.daemon.targets import (
+from servoflow.daemon.loop.targets import (
     ErrorCode,
     InputError,
     TargetInbox,

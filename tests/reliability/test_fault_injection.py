@@ -22,10 +22,10 @@ from pathlib import Path
 import pytest
 
 from servoflow.config.schema import BusConfig, DaemonConfig, JointConfig, RobotConfig
-from servoflow.daemon.cli import main as cli_main
-from servoflow.daemon.control import request
-from servoflow.daemon.runtime import Daemon
-from servoflow.daemon.targets import TargetMessage
+from servoflow.daemon.cli.main import main as cli_main
+from servoflow.daemon.service.control_socket import request
+from servoflow.daemon.service.runtime import Daemon
+from servoflow.daemon.loop.targets import TargetMessage
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.emulator import EmulatedRobot
 

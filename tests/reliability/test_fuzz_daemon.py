@@ -22,7 +22,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from servoflow.config.schema import InputConfig
-from servoflow.daemon.runtime import Daemon
+from servoflow.daemon.service.runtime import Daemon
 from servoflow.drivers.mock import MockBus
 
 from service_rig import DaemonThread, config, joint

@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 
 from servoflow.config.schema import InputConfig
-from servoflow.daemon.control import request
+from servoflow.daemon.service.control_socket import request
 from servoflow.daemon.inputs import StreamInput
-from servoflow.daemon.runtime import Daemon
+from servoflow.daemon.service.runtime import Daemon
 from servoflow.drivers.mock import MockBus
 
 from service_rig import DaemonThread, config, joint

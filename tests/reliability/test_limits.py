@@ -8,7 +8,7 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servoflow.daemon.clock import Jitter
+from servoflow.daemon.base.clock import Jitter
 
 from service_rig import joint, make_rig
 

@@ -16,7 +16,7 @@ import pytest
 
 from servoflow.config.loader import ConfigError, parse_config
 from servoflow.config.schema import InputConfig
-from servoflow.daemon.runtime import Daemon
+from servoflow.daemon.service.runtime import Daemon
 from servoflow.drivers.mock import MockBus
 
 from service_rig import ROBOT_TOML, DaemonThread, config, joint

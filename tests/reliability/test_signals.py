@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from servoflow.config.loader import load_config
-from servoflow.daemon.control import DaemonNotRunning, request
+from servoflow.daemon.service.control_socket import DaemonNotRunning, request
 from servoflow.drivers.emulator import EmulatedRobot
 
 SERVOFLOW = str(Path(sys.executable).with_name("servoflow"))
@@ -217,7 +217,7 @@ def test_stop_signals_are_counted_not_merged(tmp_path: Path) -> None:
     """Two stop signals handled in one pass (they came between two ticks) still count as two;
     a SIGHUP during the park does not cut it short; a stop for another reason (a timed run)
     is cut short by the first signal."""
-    from servoflow.daemon.runtime import Daemon
+    from servoflow.daemon.service.runtime import Daemon
     from servoflow.drivers.mock import MockBus
 
     from service_rig import config, joint

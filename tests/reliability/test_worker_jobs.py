@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from servoflow.daemon.bus_worker import BusWorker
+from servoflow.daemon.workers.thread import BusWorker
 from servoflow.drivers.mock import MockBus
 
 

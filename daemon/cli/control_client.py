@@ -1,0 +1,70 @@
+"""Talking to a running daemon from the tuning commands: find its socket, ask, explain failures.
+
+The socket is found like ``servoflow status`` finds it (``--socket``, else the config's
+``daemon.control_socket``, else the systemd default); requests go through
+:func:`.control.request`, one connection each (a local Unix socket connects in tens of
+microseconds, and the daemon keeps no per-client state to lose).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Mapping
+from typing import Any
+
+from ..service.control_socket import DaemonNotRunning, request
+
+TIMEOUT = 3.0
+
+
+class CommandError(Exception):
+    """A tuning command failed; the message is for the user as is (exit code attached)."""
+
+    def __init__(self, message: str, code: int = 1) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class ControlClient:
+    """Request/reply with one daemon. Errors become :class:`CommandError` with a clear message."""
+
+    def __init__(self, path: str, *, config: str | None = None, timeout: float = TIMEOUT) -> None:
+        self.path = path
+        self.config = config
+        self.timeout = timeout
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ControlClient:
+        from servoflow.config.loader import ConfigError
+
+        from .status_cmd import socket_path
+
+        try:
+            return cls(socket_path(args), config=getattr(args, "config", None))
+        except ConfigError as exc:
+            raise CommandError(str(exc), 2) from None
+
+    def not_running(self) -> str:
+        how = f"servoflow run --config {self.config or 'robot.toml'}"
+        return f"no daemon answering on {self.path} (is `{how}` running?)"
+
+    def call(self, cmd: str, **fields: Any) -> dict[str, Any]:
+        """Send ``{"cmd": cmd, **fields}``; the reply without ``ok``, or CommandError."""
+        req: Mapping[str, Any] = {"cmd": cmd, **fields}
+        try:
+            reply = request(self.path, req, timeout=self.timeout)
+        except DaemonNotRunning as exc:
+            if os.path.exists(self.path) and not os.access(self.path, os.R_OK | os.W_OK):
+                raise CommandError(str(exc), 3) from None  # permissions: its message says why
+            raise CommandError(self.not_running(), 3) from None
+        except TimeoutError:
+            raise CommandError(f"the daemon on {self.path} did not answer within {self.timeout:g} s", 1) from None
+        except (OSError, ValueError) as exc:
+            raise CommandError(f"{self.path}: {exc}", 1) from None
+        if not reply.get("ok"):
+            error = str(reply.get("error", "request failed"))
+            if error.startswith("cmd: unknown command"):
+                error = (f"the daemon on {self.path} does not know {cmd!r}: it is an older "
+                         "servoflow; restart it with this version")
+            raise CommandError(error, 2)
+        return reply

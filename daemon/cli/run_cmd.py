@@ -1,0 +1,49 @@
+"""`servoflow run --config robot.toml`: the daemon in the foreground, logging to stderr."""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+log = logging.getLogger("servoflow.run")
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run the daemon: targets in, smoothed goal positions out",
+        description="Run the control loop for the robot in CONFIG until SIGINT/SIGTERM. "
+        "Logs go to stderr; `servoflow status` shows the live state.",
+    )
+    p.add_argument("--config", "-c", required=True, metavar="CONFIG", help="robot TOML file")
+    p.add_argument("--socket", metavar="PATH", help="control socket (default: the config's daemon.control_socket)")
+    p.add_argument("--seconds", type=float, metavar="N", help="stop after N seconds (tests, benchmarks)")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    from servoflow.config.loader import ConfigError, load_config, remote_endpoints
+    from servoflow.drivers.errors import BusError
+
+    from ..service.control_socket import SocketInUse
+    from ..inputs.common import InputStartError
+    from ..loop.loop import StartupError
+    from ..service.runtime import Daemon
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"servoflow run: {exc}", file=sys.stderr)
+        return 2
+    if not args.verbose:  # -v on the command line wins over the config's log_level
+        logging.getLogger().setLevel(getattr(logging, config.daemon.log_level.upper(), logging.INFO))
+    for warning in remote_endpoints(config, listening=False):  # inputs warn as they bind
+        log.warning("%s", warning)
+    daemon = Daemon(config, control_socket=args.socket)
+    try:
+        reason = daemon.run(seconds=args.seconds)
+    except (StartupError, BusError, InputStartError, SocketInUse, OSError) as exc:
+        print(f"servoflow run: cannot start: {exc}", file=sys.stderr)
+        return 1
+    log.info("servoflow run: %s", reason or "stopped")
+    return 0

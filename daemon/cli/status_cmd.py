@@ -1,0 +1,199 @@
+"""`servoflow status --config robot.toml [--json] [--socket PATH]`: the running daemon's state.
+
+The table is rendered by :func:`render_status`, which ``servoflow demo`` reuses for its live
+view, so both always show the same thing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "status",
+        help="show the running daemon's joints, loop timing, buses and inputs",
+        description="Ask the daemon of CONFIG over its control socket for its live state.",
+    )
+    p.add_argument("--config", "-c", metavar="CONFIG", help="robot TOML file (for the socket path)")
+    p.add_argument("--socket", metavar="PATH", help="control socket path (overrides the config's)")
+    p.add_argument("--json", action="store_true", help="print the raw status as JSON")
+    p.set_defaults(func=main)
+
+
+def socket_path(args: argparse.Namespace) -> str:
+    """The control socket: --socket, else the config's daemon.control_socket, else the default."""
+    if args.socket:
+        return str(args.socket)
+    if args.config:
+        from servoflow.config.loader import load_config
+
+        return load_config(args.config).daemon.control_socket
+    from servoflow.config.schema import DEFAULT_CONTROL_SOCKET
+
+    return DEFAULT_CONTROL_SOCKET
+
+
+def main(args: argparse.Namespace) -> int:
+    from servoflow.config.loader import ConfigError
+
+    from ..service.control_socket import DaemonNotRunning, request
+
+    try:
+        path = socket_path(args)
+    except ConfigError as exc:
+        print(f"servoflow status: {exc}", file=sys.stderr)
+        return 2
+    try:
+        reply = request(path, {"cmd": "status"})
+    except DaemonNotRunning as exc:
+        print(f"servoflow status: the daemon is not running: {exc}", file=sys.stderr)
+        return 3
+    except (OSError, ValueError) as exc:
+        print(f"servoflow status: {path}: {exc}", file=sys.stderr)
+        return 1
+    if not reply.get("ok"):
+        print(f"servoflow status: {reply.get('error', 'error')}", file=sys.stderr)
+        return 1
+    status = reply["status"]
+    try:
+        if args.json:
+            json.dump(status, sys.stdout, indent=2)
+            sys.stdout.write("\n")
+        else:
+            sys.stdout.write(render_status(status))
+        sys.stdout.flush()
+    except BrokenPipeError:  # `servoflow status | head` closed the pipe: not an error
+        # point stdout at /dev/null so the interpreter's final flush does not fail again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
+
+
+# -- rendering -------------------------------------------------------------------------------
+
+def _f(value: Any, fmt: str = "{:.1f}", none: str = "-") -> str:
+    if value is None:
+        return none
+    try:
+        return fmt.format(value)
+    except (ValueError, TypeError):
+        return str(value)
+
+
+def _table(headers: Sequence[str], rows: Sequence[Sequence[str]], right: set[int]) -> list[str]:
+    widths = [len(h) for h in headers]
+    for row in rows:
+        for i, cell in enumerate(row):
+            widths[i] = max(widths[i], len(cell))
+
+    def line(cells: Sequence[str]) -> str:
+        return "  ".join(c.rjust(widths[i]) if i in right else c.ljust(widths[i])
+                         for i, c in enumerate(cells)).rstrip()
+
+    return [line(headers), line(["-" * w for w in widths])] + [line(r) for r in rows]
+
+
+def render_status(status: Mapping[str, Any], *, bars: bool = False, width: int = 0) -> str:
+    """Human-readable status; ``bars`` adds a position bar per joint (the demo's live view);
+    ``width`` > 0 cuts lines to fit a terminal."""
+    units = status.get("units", "deg")
+    out: list[str] = []
+    loop = status.get("loop")
+    head = f"servoflow {status.get('state', '?')}  pid {status.get('pid', '?')}"
+    if status.get("config"):
+        head += f"  config {status['config']}"
+    head += f"  up {_f(status.get('uptime_s'), '{:.0f}')} s"
+    out.append(head)
+    if loop:
+        late = loop.get("lateness_recent_ms") or loop.get("lateness_ms") or {}
+        out.append(
+            f"loop  {_f(loop.get('achieved_hz'), '{:.1f}')} / {_f(loop.get('rate_hz'), '{:g}')} Hz"
+            f"  ticks {loop.get('ticks', 0)}  overruns {loop.get('overruns', 0)}"
+            f"  lateness p50 {_f(late.get('p50'), '{:.3f}')} p99 {_f(late.get('p99'), '{:.3f}')}"
+            f" max {_f(late.get('max'), '{:.3f}')} ms (last minute)"
+            f"  stream {'stale (holding)' if loop.get('stale') else 'live'}"
+        )
+    reload = status.get("reload") or {}
+    if reload.get("restart_needed"):
+        # Changes a SIGHUP could not apply live stay listed until the daemon restarts.
+        out.append("restart needed for: " + "; ".join(map(str, reload["restart_needed"])))
+    last = reload.get("last") or {}
+    if last.get("error"):
+        out.append(f"last reload refused, old config still running: {last['error']}")
+    joints = status.get("joints") or []
+    if joints:
+        rows = []
+        for j in joints:
+            # the safety policy's state when it has one (faulted, offline, limited), then the
+            # servo's own fault words
+            state = j.get("state")
+            notes = [state] if state and state != "ok" else []
+            notes += list(j.get("faults") or [])
+            if j.get("warning"):
+                notes.append(str(j["warning"]))
+            if not notes and not j.get("active", True):
+                notes.append("inactive")
+            faults = ", ".join(notes)
+            row = [
+                j["name"], f"{j.get('bus')}/{j.get('id')}",
+                _f(j.get("target")), _f(j.get("commanded")), _f(j.get("present")),
+                _f(j.get("error"), "{:+.1f}"), _f(j.get("temperature"), "{:.0f}"),
+                _f(j.get("voltage"), "{:.1f}"), faults or "ok",
+            ]
+            if bars:
+                row.append(_bar(j, 24))
+            rows.append(row)
+        headers = ["joint", "bus/id", f"target {units}", "commanded", "present", "error",
+                   "temp C", "volts", "state / faults"] + (["position (min..max; o=commanded, |=target)"] if bars else [])
+        out.append("")
+        out.extend(_table(headers, rows, right={2, 3, 4, 5, 6, 7}))
+    buses = status.get("buses") or []
+    if buses:
+        rows = []
+        for b in buses:
+            wms = b.get("write_ms") or {}
+            lat = b.get("latency_ms") or {}
+            rows.append([
+                b["name"], "up" if b.get("up", True) else "DOWN",
+                str(b.get("writes", 0)), str(b.get("write_errors", 0)),
+                str(b.get("reads", 0)), str(b.get("read_errors", 0)),
+                _f(wms.get("p99"), "{:.2f}"), _f(lat.get("p99"), "{:.2f}"),
+                (b.get("last_error") or "")[:40],
+            ])
+        out.append("")
+        out.extend(_table(["bus", "state", "writes", "write err", "reads", "read err",
+                           "write p99 ms", "in->out p99 ms", "last error"], rows, right={2, 3, 4, 5, 6, 7}))
+    inputs = status.get("inputs") or []
+    if inputs:
+        rows = [[i["name"], str(i.get("address", "")), str(i.get("accepted", 0)),
+                 str(i.get("rejected", 0)), str(i.get("rate_limited", 0)), str(i.get("clamped", 0))]
+                for i in inputs]
+        out.append("")
+        out.extend(_table(["input", "address", "accepted", "rejected", "rate limited", "clamped"],
+                          rows, right={2, 3, 4, 5}))
+    lines = [line[:width] if width else line for line in out]
+    return "\n".join(lines) + "\n"
+
+
+def _bar(joint: Mapping[str, Any], width: int) -> str:
+    lo, hi = joint.get("min"), joint.get("max")
+    if lo is None or hi is None or hi <= lo:
+        return ""
+    cells = [" "] * width
+
+    def pos(value: Any) -> int | None:
+        if value is None:
+            return None
+        x = (float(value) - lo) / (hi - lo)
+        return min(width - 1, max(0, round(x * (width - 1))))
+
+    t, c = pos(joint.get("target")), pos(joint.get("commanded"))
+    if t is not None:
+        cells[t] = "|"
+    if c is not None:
+        cells[c] = "o"
+    return "[" + "".join(cells) + "]"

@@ -1,0 +1,337 @@
+"""The daemon assembled: buses, inputs, control loop and control socket for one robot.
+
+``servoflow run`` and ``servoflow demo`` both build a :class:`Daemon`. Start-up order is
+chosen so that everything that can fail for reasons outside the robot (another daemon on the
+control socket, an input port in use, a bus that does not open) fails *before* a servo is
+touched; torque goes on last, at the present positions.
+
+Signals: the handlers only record the signal; the control loop looks at the record once per
+tick (gunicorn's arbiter pattern), so no lock or I/O ever runs inside a handler.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from servoflow.config.schema import RobotConfig
+from servoflow.drivers.portlock import PortClaim
+
+from ..workers.process import BusSpec
+from ..base.clock import Clock, RealClock
+from .control_socket import ControlError, ControlServer
+from ..workers.forkserver import ForkServer
+from ..inputs.manager import InputManager
+from ..loop.loop import ControlLoop, inputs_in_loop, uses_process
+from ..motion.params import Params, TuningError, checked, number
+from .layer import ServiceLayer
+from ..loop.targets import TargetInbox, TargetSchema
+from .tuning import TuningService
+
+log = logging.getLogger(__name__)
+
+SET_TIMEOUT = 2.0  # seconds a control command waits for the loop to apply it
+TUNABLE = ("f", "zeta", "r")
+
+
+class Daemon:
+    """One robot's daemon. ``buses`` (name -> open Bus) replaces opening the configured ports
+    (tests, the demo); ``control_socket`` overrides the configured path."""
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        *,
+        clock: Clock | None = None,
+        buses: Mapping[str, Any] | None = None,
+        control_socket: str | os.PathLike[str] | None = None,
+        bus_options: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.config = config
+        self.clock: Clock = clock if clock is not None else RealClock(
+            realtime_priority=config.daemon.realtime_priority or None)
+        self._given_buses = dict(buses) if buses is not None else None
+        self.buses: dict[str, Any] = {}
+        self._bus_options = dict(bus_options or {})
+        self.control_path = os.fspath(control_socket or config.daemon.control_socket)
+        self.schema = TargetSchema.from_config(config)
+        self.inbox = TargetInbox(self.schema)
+        self.inputs: InputManager | None = None
+        self.loop: ControlLoop | None = None
+        self.control = ControlServer(self.control_path)
+        # Forks the bus worker processes (daemon/workers/forkserver.py); started only if a bus has one.
+        self.forkserver = ForkServer()
+        self.state = "created"
+        self.started_at = math.nan
+        self._signals: deque[int] = deque()
+        self._stop_signals = 0          # SIGINT/SIGTERM received and handled
+        self._stop_reason = ""
+        self._register_commands()
+        self.tuning = TuningService(self)
+        # systemd notification, watchdog, safety policy, reloads (docs/guides/service.md): called at start,
+        # on signals, around the stop and for status
+        self.service = ServiceLayer(self)
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def start(self) -> None:
+        """Bring everything up; on failure, undo what was done and re-raise."""
+        self.state = "starting"
+        # The interpreter lock is handed to a waiting thread only after the switch interval
+        # (5 ms by default): a loop thread waking from its sleep while a bus worker runs SDK
+        # code would be that late. A tenth of a period keeps the hand-over within budget.
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, 0.1 / self.config.daemon.rate_hz))
+        try:
+            if self._uses_processes():
+                self._start_forkserver()
+            self.control.start()
+            self.inputs = InputManager(self.config.inputs, self.schema, self.inbox, self.clock)
+            self.inputs.open()
+            self.buses = self._open_buses()
+            self.loop = ControlLoop(self.config, self.buses, self.inbox, clock=self.clock,
+                                    bus_specs=self._bus_specs(), forkserver=self.forkserver)
+            self.loop.start()
+            self.tuning.attach(self.loop)
+            in_loop = inputs_in_loop(self.config.daemon)
+            self.inputs.start(thread=not in_loop)
+            if in_loop:
+                self.loop.input_pass = self.inputs.serve_pass
+        except BaseException:
+            self.state = "failed"
+            self.shutdown()
+            raise
+        self.started_at = self.clock.monotonic()
+        self.state = "running"
+        self.service.started()
+
+    def _start_forkserver(self) -> None:
+        """First of all, while ``servoflow run`` or ``demo`` has a single thread: the server
+        is then forked (daemon/workers/forkserver.py). The drivers are imported before, so the server
+        and its workers share them with this process."""
+        from servoflow.drivers.bus import bus_class
+
+        for b in self.config.buses:
+            with contextlib.suppress(ValueError):   # an unknown protocol fails when it opens
+                bus_class(b.protocol)
+        self.forkserver.start()
+
+    def _uses_processes(self) -> bool:
+        cfg = self.config
+        return self._given_buses is None and any(
+            uses_process(b, cfg.daemon.rate_hz) for b in cfg.buses if cfg.joints_on(b.name))
+
+    def _bus_specs(self) -> dict[str, BusSpec]:
+        """How worker processes reopen the buses this daemon opened (none for buses handed
+        in as objects: those stay with threads in this process)."""
+        if self._given_buses is not None:
+            return {}
+        # This process keeps the ports' locks; a worker process accepts them as its own.
+        claim = PortClaim(role="daemon", owner_pid=os.getpid())
+        return {b.name: BusSpec(b.protocol, b.port, b.baudrate,
+                                options={"port_claim": claim, **self._bus_options})
+                for b in self.config.buses if b.name in self.buses}
+
+    def _open_buses(self) -> dict[str, Any]:
+        if self._given_buses is not None:
+            return dict(self._given_buses)
+        from servoflow.drivers.bus import open_bus
+
+        opened: dict[str, Any] = {}
+        try:
+            for bus in self.config.buses:
+                if not self.config.joints_on(bus.name):
+                    log.warning("bus %s has no joints; not opening %s", bus.name, bus.port)
+                    continue
+                models = {j.id: j.model for j in self.config.joints_on(bus.name) if j.model}
+                # The lock is held here for the daemon's life. TIOCEXCL is left to a bus
+                # worker process, which opens its own connection after this one.
+                claim = PortClaim(role="daemon",
+                                  tty_exclusive=not uses_process(bus, self.config.daemon.rate_hz))
+                opened[bus.name] = open_bus(bus.protocol, bus.port, bus.baudrate, models=models,
+                                            **{"port_claim": claim, **self._bus_options})
+                log.info("bus %s: %s on %s at %d bit/s", bus.name, bus.protocol, bus.port, bus.baudrate)
+        except BaseException:
+            for b in opened.values():
+                with contextlib.suppress(Exception):
+                    b.close()
+            raise
+        return opened
+
+    def run(self, *, seconds: float | None = None, on_tick: Callable[[], None] | None = None) -> str:
+        """Start, tick until a stop signal (or ``seconds``), shut down; returns why it stopped."""
+        self.install_signal_handlers()
+        try:
+            self.start()
+        except BaseException:
+            self.restore_signal_handlers()
+            raise
+        assert self.loop is not None
+        end = math.inf if seconds is None else self.clock.monotonic() + seconds
+        loop = self.loop
+        try:
+            while True:
+                if self._signals:
+                    self._handle_signals()
+                if self._stop_reason:
+                    break
+                if loop.scheduler is not None and loop.scheduler.now >= end:
+                    self._stop_reason = f"ran for {seconds:g} s"
+                    break
+                loop.tick()
+                if on_tick is not None:
+                    on_tick()
+        finally:
+            try:
+                self.service.stop_policy()     # loop thread, loop still running (park)
+            except Exception:
+                log.exception("stop policy failed")
+            self.shutdown()
+            self.restore_signal_handlers()
+        return self._stop_reason
+
+    def request_stop(self, reason: str) -> None:
+        self._stop_reason = reason
+
+    def shutdown(self) -> None:
+        """Stop inputs, the loop and the socket, apply the stop policy's torque action
+        (hold, release), close buses."""
+        if self.state == "stopped":
+            return
+        self.state = "stopping"
+        if self.inputs is not None:
+            self.inputs.stop()
+        if self.loop is not None:
+            self.loop.stop()
+            try:
+                self.service.after_loop_stop()   # workers stopped, buses still open: release
+            except Exception:
+                log.exception("stop policy (after the loop) failed")
+        self.forkserver.close()     # after the workers: it would kill them
+        self.control.stop()
+        if self._given_buses is None:
+            for name, bus in self.buses.items():
+                try:
+                    bus.close()
+                except Exception as exc:  # closing must not hide why we stopped
+                    log.warning("bus %s: close failed: %s", name, exc)
+        self.service.close()
+        if getattr(self, "_switch_interval", None) is not None:
+            sys.setswitchinterval(self._switch_interval)
+        self.state = "stopped"
+        log.info("stopped%s", f" ({self._stop_reason})" if self._stop_reason else "")
+
+    # -- signals -----------------------------------------------------------------------------
+    _HANDLED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+    def install_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        self._previous = {s: signal.signal(s, self._on_signal) for s in self._HANDLED}
+
+    def restore_signal_handlers(self) -> None:
+        for sig, handler in getattr(self, "_previous", {}).items():
+            with contextlib.suppress(ValueError, TypeError):
+                signal.signal(sig, handler)
+        self._previous = {}
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self._signals.append(signum)   # deque.append is atomic; nothing else happens here
+
+    def _handle_signals(self) -> None:
+        while self._signals:
+            signum = self._signals.popleft()
+            name = signal.Signals(signum).name
+            if self.service.on_signal(signum):     # SIGHUP: reload
+                continue
+            if signum in (signal.SIGINT, signal.SIGTERM):
+                self._stop_signals += 1
+                if self._stop_signals == 1:
+                    log.info("%s: stopping", name)
+                    self._stop_reason = name
+
+    def stop_signalled_again(self) -> bool:
+        """A second SIGINT/SIGTERM (a second Ctrl-C, systemd's final TERM): cut the park short.
+        Counts signals that came together with the first one too, and ones not handled yet
+        (the park runs the loop's ticks, not this thread's signal handling)."""
+        pending = sum(1 for s in self._signals if s in (signal.SIGINT, signal.SIGTERM))
+        other_first = 1 if self._stop_signals == 0 and self._stop_reason else 0   # e.g. "ran for 60 s"
+        return self._stop_signals + pending + other_first > 1
+
+    # -- control commands -------------------------------------------------------------------
+    def _register_commands(self) -> None:
+        self.control.register("status", lambda req: {"status": self.status()})
+        self.control.register("params", self._cmd_params)
+        self.control.register("set", self._cmd_set)
+
+    def _require_loop(self) -> ControlLoop:
+        if self.loop is None or self.state != "running":
+            raise ControlError(f"daemon is {self.state}, not running yet")
+        return self.loop
+
+    def _joint_arg(self, req: Mapping[str, Any], loop: ControlLoop) -> str:
+        joint = req.get("joint")
+        if not isinstance(joint, str):
+            raise ControlError(f"joint: expected a joint name (joints: {', '.join(loop.names)})")
+        if joint not in loop.names:
+            raise ControlError(f"joint: unknown joint {joint!r} (joints: {', '.join(loop.names)})")
+        return joint
+
+    def _cmd_params(self, req: Mapping[str, Any]) -> dict[str, Any]:
+        loop = self._require_loop()
+        if req.get("joint") is None:
+            return {"params": {name: loop.joint_params(name) for name in loop.names}}
+        joint = self._joint_arg(req, loop)
+        return {"joint": joint, "params": loop.joint_params(joint)}
+
+    def _cmd_set(self, req: Mapping[str, Any]) -> dict[str, Any]:
+        loop = self._require_loop()
+        joint = self._joint_arg(req, loop)
+        unknown = sorted(set(req) - {"cmd", "joint", *TUNABLE})
+        if unknown:
+            raise ControlError(f"{unknown[0]}: not settable (settable: {', '.join(TUNABLE)})")
+        values: dict[str, float] = {}
+        try:
+            for key in TUNABLE:
+                if key in req:
+                    values[key] = number(key, req[key])
+            if not values:
+                raise ControlError(f"nothing to set: give at least one of {', '.join(TUNABLE)}")
+            # The same check and wording as `tune` (the follower's own rules).
+            checked(joint, Params(**{**loop.joint_params(joint), **values}))
+        except TuningError as exc:
+            raise ControlError(str(exc)) from None
+        future = loop.submit(lambda: loop.set_params(joint, **values))
+        try:
+            params = future.result(timeout=SET_TIMEOUT)
+        except ValueError as exc:
+            raise ControlError(f"{joint}: {exc}") from None
+        except TimeoutError:
+            raise ControlError(f"the control loop did not apply the change within {SET_TIMEOUT:g} s") from None
+        log.info("joint %s retuned: %s", joint, ", ".join(f"{k}={v:g}" for k, v in values.items()))
+        return {"joint": joint, "params": params}
+
+    def status(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "state": self.state,
+            "pid": os.getpid(),
+            "config": str(self.config.source) if self.config.source is not None else None,
+            "uptime_s": (self.clock.monotonic() - self.started_at) if self.started_at == self.started_at else 0.0,
+            "units": self.config.daemon.units,
+        }
+        if self.loop is not None and self.loop.scheduler is not None:
+            out.update(self.loop.status())
+        out["inputs"] = [
+            {"name": name, **stats} for name, stats in (self.inputs.stats() if self.inputs else {}).items()
+        ]
+        out["control"] = {"requests": self.control.requests, "errors": self.control.errors}
+        self.service.decorate(out)
+        out["time"] = time.time()
+        return out

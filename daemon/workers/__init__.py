@@ -1,0 +1,2 @@
+"""Bus workers: the thread worker, the process worker and the fork server that starts the
+processes."""
