@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from servoflow.daemon.motion import quaternion as quat
-from servoflow.daemon.motion.follower import QuaternionFollower, SecondOrderFollower
+from servoflow.daemon.motion.follower import SecondOrderFollower
+from servoflow.daemon.motion.quaternion import QuaternionFollower
 
 METHODS = QuaternionFollower.METHODS
 

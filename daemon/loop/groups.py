@@ -24,7 +24,7 @@ import numpy as np
 
 from servoflow.config.schema import GroupConfig
 
-from ..motion.follower import QuaternionFollower
+from ..motion.quaternion import QuaternionFollower
 from ..motion.orientation import euler_to_quat, quat_to_euler
 
 

@@ -44,19 +44,10 @@ from servoflow.daemon.motion.response import (
 )
 
 
-def __getattr__(name: str) -> object:
-    # QuaternionFollower lives in quaternion.py (it builds on this module); offered here too
-    # so the whole follower API is one import.
-    if name == "QuaternionFollower":
-        from servoflow.daemon.motion.quaternion import QuaternionFollower
-
-        return QuaternionFollower
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
+# QuaternionFollower lives in quaternion.py, which builds on this module; the library import
+# `servoflow.daemon.follower` offers both.
 __all__ = [
     "SecondOrderFollower",
-    "QuaternionFollower",
     "StepMetrics",
     "critical_timestep",
     "step_metrics",
