@@ -13,7 +13,7 @@ import pytest
 from servoflow.config.loader import load_config
 from servoflow.daemon.cli.control_client import ControlClient
 from servoflow.daemon.motion.params import PRESETS, Params
-from servoflow.daemon.cli.tune_cmd import save_params
+from servoflow.daemon.cli.tuning import save_params
 from servoflow.daemon.cli.tune_ui import TuneUI, decode_keys, default_step, nudge
 
 from tune_daemon import TuneRobot, robot  # noqa: F401 (robot is a fixture)

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import termplot
+from .formatting import fmt_num, fmt_time
 from ..motion.follower import SecondOrderFollower, critical_timestep
 from ..motion.response import StepMetrics, step_metrics, step_response
 
@@ -110,22 +111,6 @@ def simulate(f: float, zeta: float, r: float, integrator: str, period: float, ti
     for k in range(1, ticks + 1):
         y[k] = float(np.asarray(follower.update(period, 1.0)).reshape(-1)[0])
     return y
-
-
-# ------------------------------------------------------------------------------ formatting
-def fmt_time(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "never"
-    ms = seconds * 1e3
-    if ms < 1.0:
-        return f"{ms:.3f} ms"
-    if seconds < 1.0:
-        return f"{ms:.0f} ms" if ms >= 100.0 else f"{ms:.1f} ms"
-    return f"{seconds:.2f} s"
-
-
-def fmt_num(value: float) -> str:
-    return f"{value:g}"
 
 
 def headline(p: Preview) -> str:

@@ -26,10 +26,10 @@ from collections.abc import Callable
 from typing import Any, Protocol, TextIO
 
 from .control_client import CommandError, ControlClient
-from ..motion.params import KNOBS, PRESETS, Params, TuningError, checked, metrics_line
-from .preview_cmd import fmt_num, fmt_time
+from ..motion.params import KNOBS, PRESETS, Params, TuningError, checked
+from .formatting import fmt_duration, fmt_num, fmt_time, metrics_line
 from .trace import TraceCollector, measure_step, step_window, tracking
-from .tune_cmd import config_path_for, default_hold, fmt_duration, save_params
+from .tuning import config_path_for, default_hold, save_params
 
 WINDOW = 6.0            # seconds of live plot
 FRAME_INTERVAL = 0.1    # redraw (and trace poll) period

@@ -95,15 +95,5 @@ def preview_curve(params: Params, samples: int, seconds: float = PREVIEW_SECONDS
     return [float(v) for v in step_response(params.f, params.zeta, params.r, t)]
 
 
-def metrics_line(m: StepMetrics) -> str:
-    from ..cli.preview_cmd import fmt_time
-
-    parts = [f"overshoot {m.overshoot * 100:.1f} %"]
-    if m.undershoot > 0:
-        parts.append(f"wind-up {m.undershoot * 100:.0f} %")
-    parts += [f"rise {fmt_time(m.rise_time)}", f"settles {fmt_time(m.settling_time)}"]
-    return ", ".join(parts)
-
-
 def finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
