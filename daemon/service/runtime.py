@@ -25,10 +25,9 @@ from typing import Any
 from servoflow.config.schema import RobotConfig
 from servoflow.drivers.portlock import PortClaim
 
-from ..workers.process import BusSpec
+from ..workers.process import BusSpec, worker_fork_server
 from ..base.clock import Clock, RealClock
 from .control_socket import ControlError, ControlServer
-from ..workers.forkserver import ForkServer
 from ..inputs.manager import InputManager
 from ..loop.loop import ControlLoop, inputs_in_loop, uses_process
 from ..motion.params import Params, TuningError, checked, number
@@ -68,7 +67,7 @@ class Daemon:
         self.loop: ControlLoop | None = None
         self.control = ControlServer(self.control_path)
         # Forks the bus worker processes (daemon/workers/forkserver.py); started only if a bus has one.
-        self.forkserver = ForkServer()
+        self.forkserver = worker_fork_server()
         self.state = "created"
         self.started_at = math.nan
         self._signals: deque[int] = deque()

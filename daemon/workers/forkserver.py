@@ -20,7 +20,10 @@ How the server comes to be depends on the daemon at that moment:
 Over one SOCK_SEQPACKET socketpair, pickled tuples (the daemon is the only peer):
 
 * daemon -> server: ``("fork", setup)`` with the worker's three channel ends attached
-  (SCM_RIGHTS), ``("kill", pid)``;
+  (SCM_RIGHTS), ``("kill", pid)``; ``setup["entry"]`` names the function the worker runs
+  (``"module:function"``, called with the descriptors and ``setup``) and ``setup["prepare"]``
+  what the server runs before the fork (its imports then shared), so this module knows
+  nothing of what a worker does;
 * server -> daemon: ``("ready",)`` once its imports are done, ``("forked", pid)`` or
   ``("failed", reason)`` per fork, in order, and ``("exit", pid, code)`` when it reaps a
   worker.
@@ -38,6 +41,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import gc
+import importlib
 import logging
 import os
 import pickle
@@ -61,7 +65,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 # A BLAS pool would make the server multi-threaded from its first import; the workers'
 # vectors are a few servos long and gain nothing from one either.
 SINGLE_THREADED_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-_BOOT = "import sys; from servoflow.daemon.workers.forkserver import serve; sys.exit(serve(*map(int, sys.argv[1:])))"
+_BOOT = ("import sys; from servoflow.daemon.workers.forkserver import serve; "
+         "sys.exit(serve(int(sys.argv[1]), int(sys.argv[2]), preload=sys.argv[3:]))")
 
 
 class ForkServerError(RuntimeError):
@@ -160,10 +165,12 @@ class WorkerProcess:
 
 class ForkServer:
     """The daemon's handle on its fork server: started once (:meth:`start`, or by the first
-    :meth:`fork_worker`), closed after the last worker stopped."""
+    :meth:`fork_worker`), closed after the last worker stopped. ``preload`` names the modules
+    the server imports before it reports ready, so that every worker shares them."""
 
-    def __init__(self, *, log_level: int | None = None) -> None:
+    def __init__(self, *, log_level: int | None = None, preload: Sequence[str] = ()) -> None:
         self.log_level = logging.getLogger("servoflow").getEffectiveLevel() if log_level is None else log_level
+        self.preload = tuple(preload)
         self._proc: ChildProcess | None = None
         self.forked = False       # how the server was made (see the module docstring)
         self._sock: socket.socket | None = None
@@ -216,7 +223,7 @@ class ForkServer:
             if pid == 0:      # the server: never returns
                 code = 1
                 try:
-                    code = serve(fd, self.log_level, forked=True)
+                    code = serve(fd, self.log_level, preload=self.preload, forked=True)
                 finally:
                     os._exit(code)
         finally:
@@ -226,15 +233,15 @@ class ForkServer:
     def _exec(self, fd: int) -> int:
         os.set_inheritable(fd, True)
         return os.posix_spawn(
-            sys.executable, [sys.executable, "-P", "-c", _BOOT, str(fd), str(self.log_level)],
+            sys.executable, [sys.executable, "-P", "-c", _BOOT, str(fd), str(self.log_level), *self.preload],
             {**os.environ, **SINGLE_THREADED_ENV},
             file_actions=[(os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0)],
             setsigmask=STOP_SIGNALS)     # blocked until the server ignores them (see _fork)
 
     def fork_worker(self, setup: Mapping[str, Any], fds: Sequence[int],
                     timeout: float = START_TIMEOUT) -> WorkerProcess:
-        """Have the server fork a bus worker running ``child_main(fds, setup)``; ``fds`` are
-        sent along (the caller closes its copies afterwards)."""
+        """Have the server fork a worker running ``setup["entry"]`` with ``fds`` and ``setup``;
+        ``fds`` are sent along (the caller closes its copies afterwards)."""
         self.start()
         assert self._sock is not None
         fut: concurrent.futures.Future[int] = concurrent.futures.Future()
@@ -335,7 +342,7 @@ class ForkServer:
 
 
 # -- the server's side ---------------------------------------------------------------------
-def serve(fd: int, log_level: int, *, forked: bool = False) -> int:
+def serve(fd: int, log_level: int, *, preload: Sequence[str] = (), forked: bool = False) -> int:
     """The server's life on the socket ``fd``; returns its exit code."""
     for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
@@ -347,8 +354,8 @@ def serve(fd: int, log_level: int, *, forked: bool = False) -> int:
         logging.basicConfig(level=log_level, stream=sys.stderr,
                             format="%(levelname)s servoflow fork server: %(message)s")
     # What every worker runs, imported once here and shared by all of them.
-    import servoflow.daemon.workers.process
-    import servoflow.drivers.bus  # noqa: F401
+    for name in preload:
+        importlib.import_module(name)
     return _Server(socket.socket(fileno=fd)).run()
 
 
@@ -408,12 +415,16 @@ class _Server:
         if len(fds) != 3:
             self.send(("failed", f"a worker needs 3 channel descriptors, got {len(fds)}"))
             return
-        from servoflow.drivers.bus import bus_class
-
-        # The protocol's driver (and SDK) imported here once, not in every worker; an
-        # unknown protocol is left to the worker, which reports it like any set-up error.
-        with contextlib.suppress(Exception):
-            bus_class(str(setup["protocol"]))
+        try:
+            entry = _entry_point(str(setup.get("entry", "")))
+        except (ImportError, AttributeError, ValueError) as exc:
+            self.send(("failed", f"no worker entry point {setup.get('entry')!r}: {exc}"))
+            return
+        if setup.get("prepare"):
+            # The worker's own imports (a bus driver and its SDK) done here once, not in
+            # every worker; a failure is left to the worker, which reports it like any other.
+            with contextlib.suppress(Exception):
+                _entry_point(str(setup["prepare"]))(setup)
         gc.freeze()
         threads = thread_count()
         if threads != 1:
@@ -425,8 +436,7 @@ class _Server:
             code = 1
             try:
                 signal.signal(signal.SIGCHLD, signal.SIG_DFL)
-                from servoflow.daemon.workers.process import child_main
-                code = child_main(tuple(fds), setup)
+                code = entry(tuple(fds), setup)
             finally:
                 os._exit(code)
         self.children.add(pid)
@@ -460,3 +470,11 @@ class _Server:
             with contextlib.suppress(ChildProcessError):
                 os.waitpid(pid, 0)
         self.children.clear()
+
+
+def _entry_point(spec: str) -> Any:
+    """``"package.module:function"`` -> the function (imported in the server, before a fork)."""
+    module, sep, name = spec.partition(":")
+    if not sep or not module or not name:
+        raise ValueError("expected 'module:function'")
+    return getattr(importlib.import_module(module), name)

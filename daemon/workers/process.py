@@ -295,9 +295,10 @@ class ProcessBusWorker:
             "period": self.period, "realtime_priority": self.realtime_priority,
             "log_level": self.log_level, "present": self.present.tolist(),
             "last_goals": self.last_goals.tolist(),
+            "entry": f"{__name__}:child_main", "prepare": f"{__name__}:import_driver",
         }
         if self.forkserver is None:
-            self.forkserver = ForkServer(log_level=self.log_level)
+            self.forkserver = worker_fork_server(log_level=self.log_level)
         try:
             self.proc = self.forkserver.fork_worker(
                 setup, (ctl_child.fileno(), goal_child.fileno(), rep_child.fileno()))
@@ -742,6 +743,19 @@ class _ReportingWorker(BusWorker):
     def _round(self, got: tuple[float, float] | None) -> None:
         super()._round(got)
         self._child.report(self)
+
+
+def worker_fork_server(*, log_level: int | None = None) -> ForkServer:
+    """A fork server for bus worker processes: it imports this module and the bus drivers
+    before it reports ready, so every worker shares them."""
+    return ForkServer(log_level=log_level, preload=(__name__, "servoflow.drivers.bus"))
+
+
+def import_driver(cfg: Mapping[str, Any]) -> None:
+    """In the fork server, before a worker's fork: its protocol's driver and SDK."""
+    from servoflow.drivers.bus import bus_class
+
+    bus_class(str(cfg["protocol"]))
 
 
 def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
