@@ -3,14 +3,14 @@ from __future__ import annotations
 
 import math
 import threading
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from servoflow.config.schema import SafetyConfig, TemperatureLimits, VoltageLimits
 from servoflow.daemon.service.control_socket import ControlError
-from servoflow.daemon.cli.reboot_cmd import handle_reboot
+from servoflow.daemon.service.reboot import handle_reboot
+from servoflow.daemon.service.runtime import require_running
 from servoflow.daemon.service.safety import (
     FAULTED, LIMITED, OFFLINE, OK, check_temperature, check_voltage, park_settled, stale_park_due,
     stop_plan, threshold_cleared,
@@ -98,12 +98,11 @@ def test_hardware_error_faults_one_joint_the_other_keeps_tracking() -> None:
 
 
 def _start_reboot(rig, name: str) -> tuple[threading.Thread, dict]:
-    daemon = SimpleNamespace(loop=rig.loop, state="running")
     out: dict = {}
 
     def call() -> None:
         try:
-            out["reply"] = handle_reboot(daemon, rig.supervisor, {"cmd": "reboot", "joint": name},
+            out["reply"] = handle_reboot(rig.loop, rig.supervisor, {"cmd": "reboot", "joint": name},
                                          sleep=lambda s: None)
         except ControlError as exc:
             out["error"] = str(exc)
@@ -304,9 +303,9 @@ def test_one_bogus_temperature_reading_does_not_limit() -> None:
 
 
 def test_reboot_of_a_servo_that_never_comes_back(monkeypatch: pytest.MonkeyPatch) -> None:
-    from servoflow.daemon.cli import reboot_cmd
+    from servoflow.daemon.service import reboot
 
-    monkeypatch.setattr(reboot_cmd, "REBOOT_WAIT", 0.3)
+    monkeypatch.setattr(reboot, "REBOOT_WAIT", 0.3)
     rig = make_rig(TWO)
     rig.run(0.2)
     bus = rig.buses["a"]
@@ -328,9 +327,10 @@ def test_reboot_of_a_servo_that_never_comes_back(monkeypatch: pytest.MonkeyPatch
 def test_reboot_refuses_unknown_joints_and_a_stopped_daemon() -> None:
     rig = make_rig(TWO)
     with pytest.raises(ControlError, match="unknown joint"):
-        handle_reboot(SimpleNamespace(loop=rig.loop, state="running"), rig.supervisor, {"joint": "knee"})
-    with pytest.raises(ControlError, match="not running"):
-        handle_reboot(SimpleNamespace(loop=rig.loop, state="stopping"), rig.supervisor, {"joint": "elbow"})
+        handle_reboot(rig.loop, rig.supervisor, {"joint": "knee"})
+    with pytest.raises(ControlError, match="daemon is stopping, not running yet"):
+        require_running("stopping", rig.loop)
+    assert require_running("running", rig.loop) is rig.loop
 
 
 def test_a_failed_rearm_is_retried_from_a_fresh_present(monkeypatch: pytest.MonkeyPatch) -> None:

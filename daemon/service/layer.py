@@ -3,48 +3,63 @@ safety supervisor, SIGHUP reloads, the stop policy and the ``reboot``/``reload``
 
 The daemon calls four hooks -- :meth:`started`, :meth:`on_signal`, :meth:`stop_policy`
 (before shutdown, on the loop thread) and :meth:`after_loop_stop` (workers stopped, buses
-still open) -- and merges :meth:`decorate` into its status. Everything else lives in the
-modules this wires together (:mod:`.notify`, :mod:`.safety`, :mod:`.reload`,
-:mod:`.reboot_cmd`).
+still open) --, serves :meth:`commands` on its control socket and merges :meth:`decorate`
+into its status. What this layer sees of the daemon is :class:`ServiceHost`. Everything else
+lives in the modules this wires together (:mod:`.notify`, :mod:`.safety`, :mod:`.reload`,
+:mod:`.reboot`).
 """
 from __future__ import annotations
 
 import logging
 import signal
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any, Protocol
 
+from .control_socket import ControlError, Handler
 from .notify import LoopHealth, Notifier, Watchdog
-from ..cli.reboot_cmd import handle_reboot
+from .reboot import handle_reboot
 from .reload import ReloadOutcome, Reloader
 from .safety import SafetySupervisor, stop_plan
 
 if TYPE_CHECKING:
     from servoflow.config.schema import RobotConfig
 
-    from .runtime import Daemon
+    from ..loop.loop import ControlLoop
 
 log = logging.getLogger(__name__)
 
 
+class ServiceHost(Protocol):
+    """What the service layer uses of its daemon: the config (a reload replaces it), the
+    state and the loop, and the guard of the commands that need the running loop."""
+
+    config: RobotConfig
+    state: str
+    loop: ControlLoop | None
+
+    def running_loop(self) -> ControlLoop: ...
+
+
 class ServiceLayer:
-    def __init__(self, daemon: Daemon, *, notifier: Notifier | None = None) -> None:
-        self.daemon = daemon
+    def __init__(self, host: ServiceHost, *, notifier: Notifier | None = None) -> None:
+        self.host = host
         self.notifier = notifier if notifier is not None else Notifier.from_environ()
         self.supervisor: SafetySupervisor | None = None
         self.watchdog: Watchdog | None = None
         self.reloader = Reloader(
-            daemon.config.source, lambda: daemon.loop if daemon.state == "running" else None,
+            host.config.source, lambda: host.loop if host.state == "running" else None,
             on_applied=self._applied, on_reconfigure=self._reconfigure,
             notify_begin=lambda text: self.notifier.reloading(text),
             notify_end=self._reload_done,
         )
         self.stop_outcome = ""
-        daemon.control.register("reboot", self._cmd_reboot)
-        daemon.control.register("reload", self._cmd_reload)
+
+    def commands(self) -> Mapping[str, Handler]:
+        return {"reboot": self._cmd_reboot, "reload": self._cmd_reload}
 
     # -- hooks --------------------------------------------------------------------------
     def started(self) -> None:
-        loop = self.daemon.loop
+        loop = self.host.loop
         assert loop is not None
         self.supervisor = SafetySupervisor(loop)
         self.supervisor.attach()
@@ -57,33 +72,35 @@ class ServiceLayer:
     def on_signal(self, signum: int) -> bool:
         """A signal the service handles (SIGHUP: reload); False leaves it to the daemon."""
         if signum == signal.SIGHUP:
-            log.info("SIGHUP: reloading %s", self.daemon.config.source)
+            log.info("SIGHUP: reloading %s", self.host.config.source)
             self.reloader.request()
             return True
         return False
 
-    def stop_policy(self) -> None:
-        """Loop thread, when a stop was requested: STOPPING=1, then park if the policy says so."""
-        daemon = self.daemon
-        self.notifier.stopping(f"stopping ({daemon._stop_reason or 'error'})")
-        if self.supervisor is None or not daemon._stop_reason or daemon.loop is None:
+    def stop_policy(self, reason: str, *, stop_inputs: Callable[[], None],
+                    interrupted: Callable[[], bool]) -> None:
+        """Loop thread, when a stop was requested (``reason``, empty after an error):
+        STOPPING=1, then park if the policy says so. ``stop_inputs`` silences the target
+        streams first; ``interrupted`` says when a second stop signal cuts the park short."""
+        loop = self.host.loop
+        self.notifier.stopping(f"stopping ({reason or 'error'})")
+        if self.supervisor is None or not reason or loop is None:
             return
-        plan = stop_plan(daemon.loop.config)
+        plan = stop_plan(loop.config)
         if plan.action != "park":
             return
-        if daemon.inputs is not None:
-            daemon.inputs.stop()     # a live stream must not pull the joints off the park pose
+        stop_inputs()     # a live stream must not pull the joints off the park pose
         try:
-            arrived = self.supervisor.park(interrupted=daemon.stop_signalled_again)
+            arrived = self.supervisor.park(interrupted=interrupted)
             self.stop_outcome = ("parked" if arrived else
-                                 "park interrupted" if daemon.stop_signalled_again() else "park timed out")
+                                 "park interrupted" if interrupted() else "park timed out")
         except Exception:
             log.exception("park failed; releasing")
             self.stop_outcome = "park failed"
 
     def after_loop_stop(self) -> None:
         """Workers stopped, buses open: torque off for the release and park policies."""
-        loop = self.daemon.loop
+        loop = self.host.loop
         if self.supervisor is None or loop is None:
             return
         plan = stop_plan(loop.config)
@@ -121,9 +138,9 @@ class ServiceLayer:
 
     def status_line(self) -> str:
         """systemd STATUS=: rate, overruns, bus errors, joint faults, pending restarts."""
-        loop = self.daemon.loop
+        loop = self.host.loop
         if loop is None:
-            return self.daemon.state
+            return self.host.state
         sched = loop.scheduler
         parts = [f"{loop.rate:.0f}/{loop.config.daemon.rate_hz:g} Hz",
                  f"{sched.overruns if sched is not None else 0} overruns"]
@@ -148,7 +165,7 @@ class ServiceLayer:
 
     # -- reload -------------------------------------------------------------------------------
     def _applied(self, config: RobotConfig) -> None:
-        self.daemon.config = config
+        self.host.config = config
 
     def _reconfigure(self) -> None:
         if self.supervisor is not None:
@@ -156,17 +173,16 @@ class ServiceLayer:
 
     def _reload_done(self, outcome: ReloadOutcome) -> None:
         line = outcome.summary
-        if self.daemon.loop is not None:
+        if self.host.loop is not None:
             line = f"{line} | {self.status_line()}"
         self.notifier.ready(line)
 
     # -- control commands ------------------------------------------------------------------
     def _cmd_reboot(self, req: Any) -> dict[str, Any]:
-        from .control_socket import ControlError
-
-        if self.supervisor is None:
-            raise ControlError(f"daemon is {self.daemon.state}, not running yet")
-        return handle_reboot(self.daemon, self.supervisor, req)
+        loop = self.host.running_loop()
+        if self.supervisor is None:     # the moment between "running" and started()
+            raise ControlError("the safety supervisor is starting; try again")
+        return handle_reboot(loop, self.supervisor, req)
 
     def _cmd_reload(self, req: Any) -> dict[str, Any]:
         outcome = self.reloader.reload_now()

@@ -27,7 +27,7 @@ from servoflow.drivers.portlock import PortClaim
 
 from ..workers.process import BusSpec, worker_fork_server
 from ..base.clock import Clock, RealClock
-from .control_socket import ControlError, ControlServer
+from .control_socket import ControlError, ControlServer, Handler
 from ..inputs.manager import InputManager
 from ..loop.loop import ControlLoop, inputs_in_loop, uses_process
 from ..motion.params import Params, TuningError, checked, number
@@ -39,6 +39,14 @@ log = logging.getLogger(__name__)
 
 SET_TIMEOUT = 2.0  # seconds a control command waits for the loop to apply it
 TUNABLE = ("f", "zeta", "r")
+
+
+def require_running(state: str, loop: ControlLoop | None) -> ControlLoop:
+    """The one guard of every control command that needs the loop: the loop while the daemon
+    runs, else a ControlError saying what the daemon is doing instead."""
+    if loop is None or state != "running":
+        raise ControlError(f"daemon is {state}, not running yet")
+    return loop
 
 
 class Daemon:
@@ -73,11 +81,13 @@ class Daemon:
         self._signals: deque[int] = deque()
         self._stop_signals = 0          # SIGINT/SIGTERM received and handled
         self._stop_reason = ""
-        self._register_commands()
-        self.tuning = TuningService(self)
+        self.tuning = TuningService(config, self.inbox.put, self.running_loop)
         # systemd notification, watchdog, safety policy, reloads (docs/guides/service.md): called at start,
         # on signals, around the stop and for status
         self.service = ServiceLayer(self)
+        for commands in (self._commands(), self.tuning.commands(), self.service.commands()):
+            for name, handler in commands.items():
+                self.control.register(name, handler)
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -189,7 +199,9 @@ class Daemon:
                     on_tick()
         finally:
             try:
-                self.service.stop_policy()     # loop thread, loop still running (park)
+                # loop thread, loop still running (park)
+                self.service.stop_policy(self._stop_reason, stop_inputs=self._stop_inputs,
+                                         interrupted=self.stop_signalled_again)
             except Exception:
                 log.exception("stop policy failed")
             self.shutdown()
@@ -198,6 +210,10 @@ class Daemon:
 
     def request_stop(self, reason: str) -> None:
         self._stop_reason = reason
+
+    def _stop_inputs(self) -> None:
+        if self.inputs is not None:
+            self.inputs.stop()
 
     def shutdown(self) -> None:
         """Stop inputs, the loop and the socket, apply the stop policy's torque action
@@ -265,15 +281,13 @@ class Daemon:
         return self._stop_signals + pending + other_first > 1
 
     # -- control commands -------------------------------------------------------------------
-    def _register_commands(self) -> None:
-        self.control.register("status", lambda req: {"status": self.status()})
-        self.control.register("params", self._cmd_params)
-        self.control.register("set", self._cmd_set)
+    def _commands(self) -> dict[str, Handler]:
+        return {"status": lambda req: {"status": self.status()},
+                "params": self._cmd_params, "set": self._cmd_set}
 
-    def _require_loop(self) -> ControlLoop:
-        if self.loop is None or self.state != "running":
-            raise ControlError(f"daemon is {self.state}, not running yet")
-        return self.loop
+    def running_loop(self) -> ControlLoop:
+        """The loop, for a command that needs it running; see :func:`require_running`."""
+        return require_running(self.state, self.loop)
 
     def _joint_arg(self, req: Mapping[str, Any], loop: ControlLoop) -> str:
         joint = req.get("joint")
@@ -284,14 +298,14 @@ class Daemon:
         return joint
 
     def _cmd_params(self, req: Mapping[str, Any]) -> dict[str, Any]:
-        loop = self._require_loop()
+        loop = self.running_loop()
         if req.get("joint") is None:
             return {"params": {name: loop.joint_params(name) for name in loop.names}}
         joint = self._joint_arg(req, loop)
         return {"joint": joint, "params": loop.joint_params(joint)}
 
     def _cmd_set(self, req: Mapping[str, Any]) -> dict[str, Any]:
-        loop = self._require_loop()
+        loop = self.running_loop()
         joint = self._joint_arg(req, loop)
         unknown = sorted(set(req) - {"cmd", "joint", *TUNABLE})
         if unknown:

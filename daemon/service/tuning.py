@@ -35,12 +35,13 @@ import logging
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .control_socket import ControlError
+from .control_socket import ControlError, Handler
 from ..motion.orientation import euler_to_quat, quat_to_euler
 from ..motion.params import KNOBS, Params, TuningError, checked, number
 from ..loop.targets import TargetMessage
@@ -49,7 +50,6 @@ if TYPE_CHECKING:
     from servoflow.config.schema import RobotConfig
 
     from ..loop.loop import ControlLoop
-    from .runtime import Daemon
 
 log = logging.getLogger(__name__)
 
@@ -147,12 +147,17 @@ class _Target:
 
 
 class TuningService:
-    """Registers the tuning commands on a daemon's control server; see the module doc."""
+    """The tuning commands (:meth:`commands`); see the module doc. ``config`` is the daemon's
+    at start, ``send`` puts a target message into the loop's inbox and ``running_loop``
+    returns the running loop or raises the daemon's ControlError saying why there is none."""
 
-    def __init__(self, daemon: Daemon) -> None:
-        self.daemon = daemon
-        self.names = tuple(j.name for j in daemon.config.joints)
-        self.group_names = tuple(g.name for g in daemon.config.groups)
+    def __init__(self, config: RobotConfig, send: Callable[[TargetMessage], None],
+                 running_loop: Callable[[], ControlLoop]) -> None:
+        self._start_config = config
+        self._put = send
+        self._running = running_loop
+        self.names = tuple(j.name for j in config.joints)
+        self.group_names = tuple(g.name for g in config.groups)
         self.loop: ControlLoop | None = None
         self.ring: TraceRing | None = None
         self._feedback: list[tuple[np.ndarray, Any]] = []
@@ -162,14 +167,14 @@ class TuningService:
         self._recording_since = (0, math.inf)  # (first row, time) of the current recording
         self._step: _Step | None = None
         self._events: deque[_Event] = deque(maxlen=64)
-        for cmd, handler in (("get", self.cmd_get), ("tune", self.cmd_tune),
-                             ("trace", self.cmd_trace), ("step", self.cmd_step)):
-            daemon.control.register(cmd, handler)
+
+    def commands(self) -> Mapping[str, Handler]:
+        return {"get": self.cmd_get, "tune": self.cmd_tune, "trace": self.cmd_trace, "step": self.cmd_step}
 
     @property
     def config(self) -> RobotConfig:
         """The running config: a live reload replaces the loop's (limits, saved values)."""
-        return self.loop.config if self.loop is not None else self.daemon.config
+        return self.loop.config if self.loop is not None else self._start_config
 
     # -- wiring ------------------------------------------------------------------------------
     def attach(self, loop: ControlLoop) -> None:
@@ -212,11 +217,6 @@ class TuningService:
             self._recording_since = (self.ring.seq, now)
         self._active_until = now + TRACE_IDLE
         return self.ring
-
-    def _running(self) -> ControlLoop:
-        if self.loop is None or self.daemon.state != "running":
-            raise ControlError(f"daemon is {self.daemon.state}, not running yet")
-        return self.loop
 
     # -- names -----------------------------------------------------------------------------
     def _resolve(self, req: Mapping[str, Any]) -> _Target:
@@ -432,7 +432,7 @@ class TuningService:
         return tuple(g.name for g in self.config.groups if self.names[k] in g.joints)
 
     def _send(self, msg: TargetMessage, now: float) -> None:
-        self.daemon.inbox.put(dataclasses.replace(msg, received=now))
+        self._put(dataclasses.replace(msg, received=now))
 
     def _advance_step(self, now: float) -> None:
         step = self._step
