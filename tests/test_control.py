@@ -300,16 +300,17 @@ def test_daemon_status_and_set_over_the_socket(tmp_path: Path) -> None:
         assert status["loop"]["ticks"] > 10
         assert status["inputs"][0]["accepted"] == 1 and status["inputs"][0]["rejected"] == 1
         assert "elbow" in render_status(status)
-        reply = request(sock_path, {"cmd": "set", "joint": "elbow", "f": 4.0, "zeta": 0.3})
-        assert reply == {"ok": True, "joint": "elbow", "params": {"f": 4.0, "zeta": 0.3, "r": 0.0}}
-        assert request(sock_path, {"cmd": "params", "joint": "elbow"})["params"]["f"] == 4.0
-        bad = request(sock_path, {"cmd": "set", "joint": "elbow", "f": -2.0})
+        reply = request(sock_path, {"cmd": "tune", "joint": "elbow", "f": 4.0, "zeta": 0.3})
+        assert reply["ok"] is True and reply["new"] == {"f": 4.0, "zeta": 0.3, "r": 0.0}
+        assert request(sock_path, {"cmd": "get", "joint": "elbow"})["params"]["f"] == 4.0
+        bad = request(sock_path, {"cmd": "tune", "joint": "elbow", "f": -2.0})
         assert bad["ok"] is False and "elbow" in bad["error"] and "f" in bad["error"]
-        # `set` and `tune` word the same rejection the same way (one check, the follower's)
-        assert request(sock_path, {"cmd": "tune", "joint": "elbow", "f": -2.0})["error"] == bad["error"]
-        assert request(sock_path, {"cmd": "set", "joint": "knee", "f": 1.0})["error"].startswith("joint:")
-        assert "not settable" in request(sock_path, {"cmd": "set", "joint": "elbow", "min": 0})["error"]
-        assert request(sock_path, {"cmd": "set", "joint": "elbow", "r": True})["ok"] is False
+        assert "unknown joint" in request(sock_path, {"cmd": "tune", "joint": "knee", "f": 1.0})["error"]
+        assert "not a tuning value" in request(sock_path, {"cmd": "tune", "joint": "elbow", "min": 0})["error"]
+        assert request(sock_path, {"cmd": "tune", "joint": "elbow", "r": True})["ok"] is False
+        # one command for each job: the duplicates `params` and `set` are gone
+        known = request(sock_path, {"cmd": "commands"})["commands"]
+        assert "tune" in known and "get" in known and not {"params", "set"} & set(known)
     finally:
         daemon.request_stop("test over")
         thread.join(5.0)

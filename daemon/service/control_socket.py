@@ -4,9 +4,9 @@ Requests are objects with a ``cmd`` key; replies are objects with ``ok`` (and ``
 naming the problem when false)::
 
     {"cmd": "status"}                      -> {"ok": true, "status": {...}}
-    {"cmd": "commands"}                    -> {"ok": true, "commands": ["commands", "set", ...]}
-    {"cmd": "set", "joint": "elbow", "f": 3.0, "zeta": 0.4}
-                                           -> {"ok": true, "joint": "elbow", "params": {...}}
+    {"cmd": "commands"}                    -> {"ok": true, "commands": ["commands", "get", ...]}
+    {"cmd": "tune", "name": "elbow", "f": 3.0, "zeta": 0.4}
+                                           -> {"ok": true, "old": {...}, "new": {...}, ...}
 
 Handlers are registered by name (:meth:`ControlServer.register`), so later commands (live
 tuning, recording, reboot) are added without touching the transport. The server runs in

@@ -30,15 +30,11 @@ from ..base.clock import Clock, RealClock
 from .control_socket import ControlError, ControlServer, Handler
 from ..inputs.manager import InputManager
 from ..loop.loop import ControlLoop, inputs_in_loop, uses_process
-from ..motion.params import Params, TuningError, checked, number
 from .layer import ServiceLayer
 from ..loop.targets import TargetInbox, TargetSchema
 from .tuning import TuningService
 
 log = logging.getLogger(__name__)
-
-SET_TIMEOUT = 2.0  # seconds a control command waits for the loop to apply it
-TUNABLE = ("f", "zeta", "r")
 
 
 def require_running(state: str, loop: ControlLoop | None) -> ControlLoop:
@@ -282,54 +278,11 @@ class Daemon:
 
     # -- control commands -------------------------------------------------------------------
     def _commands(self) -> dict[str, Handler]:
-        return {"status": lambda req: {"status": self.status()},
-                "params": self._cmd_params, "set": self._cmd_set}
+        return {"status": lambda req: {"status": self.status()}}
 
     def running_loop(self) -> ControlLoop:
         """The loop, for a command that needs it running; see :func:`require_running`."""
         return require_running(self.state, self.loop)
-
-    def _joint_arg(self, req: Mapping[str, Any], loop: ControlLoop) -> str:
-        joint = req.get("joint")
-        if not isinstance(joint, str):
-            raise ControlError(f"joint: expected a joint name (joints: {', '.join(loop.names)})")
-        if joint not in loop.names:
-            raise ControlError(f"joint: unknown joint {joint!r} (joints: {', '.join(loop.names)})")
-        return joint
-
-    def _cmd_params(self, req: Mapping[str, Any]) -> dict[str, Any]:
-        loop = self.running_loop()
-        if req.get("joint") is None:
-            return {"params": {name: loop.joint_params(name) for name in loop.names}}
-        joint = self._joint_arg(req, loop)
-        return {"joint": joint, "params": loop.joint_params(joint)}
-
-    def _cmd_set(self, req: Mapping[str, Any]) -> dict[str, Any]:
-        loop = self.running_loop()
-        joint = self._joint_arg(req, loop)
-        unknown = sorted(set(req) - {"cmd", "joint", *TUNABLE})
-        if unknown:
-            raise ControlError(f"{unknown[0]}: not settable (settable: {', '.join(TUNABLE)})")
-        values: dict[str, float] = {}
-        try:
-            for key in TUNABLE:
-                if key in req:
-                    values[key] = number(key, req[key])
-            if not values:
-                raise ControlError(f"nothing to set: give at least one of {', '.join(TUNABLE)}")
-            # The same check and wording as `tune` (the follower's own rules).
-            checked(joint, Params(**{**loop.joint_params(joint), **values}))
-        except TuningError as exc:
-            raise ControlError(str(exc)) from None
-        future = loop.submit(lambda: loop.set_params(joint, **values))
-        try:
-            params = future.result(timeout=SET_TIMEOUT)
-        except ValueError as exc:
-            raise ControlError(f"{joint}: {exc}") from None
-        except TimeoutError:
-            raise ControlError(f"the control loop did not apply the change within {SET_TIMEOUT:g} s") from None
-        log.info("joint %s retuned: %s", joint, ", ".join(f"{k}={v:g}" for k, v in values.items()))
-        return {"joint": joint, "params": params}
 
     def status(self) -> dict[str, Any]:
         out: dict[str, Any] = {

@@ -129,7 +129,7 @@ def test_inputs_take_anything_and_count_it(live: Live, payload: bytes) -> None:
             assert set(reply) >= {"ok"} and (reply["ok"] or reply.get("error"))
 
 
-CMDS = st.sampled_from(["status", "params", "set", "get", "tune", "trace", "step", "reboot",
+CMDS = st.sampled_from(["status", "get", "tune", "trace", "step", "reboot",
                         "reload", "commands", "nope", ""])
 REQUESTS = st.one_of(
     st.fixed_dictionaries({"cmd": CMDS}, optional={
