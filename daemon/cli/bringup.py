@@ -23,7 +23,6 @@ import errno
 import os
 import socket
 import stat
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,21 +41,17 @@ from servoflow.drivers.errors import (
 )
 from servoflow.drivers.scan_cmd import Found, ProgressBar, bauds_for, scan_port
 
+from .errors import EXIT_USAGE, CliError
+
 #: Return Delay Time register unit on every supported family (Dynamixel and Feetech): 2 us.
 RETURN_DELAY_UNIT_US = 2
 
-# Exit codes shared by the bring-up commands (as `servoflow scan`): 1 = the bus is not as
-# needed (no servo, several servos, daemon running), 2 = cannot even talk (port, usage).
-EXIT_STATE = 1
-EXIT_USAGE = 2
 
 
-class BringupError(Exception):
-    """A problem the user can act on; ``str()`` is the whole message, no traceback."""
-
-    def __init__(self, message: str, code: int = EXIT_STATE) -> None:
-        super().__init__(message)
-        self.code = code
+class BringupError(CliError):
+    """A bring-up problem the user can act on. The exit code says which kind (as `servoflow
+    scan`): EXIT_FAILED, the bus is not as needed (no servo, several servos, daemon running);
+    EXIT_USAGE, cannot even talk (port, usage)."""
 
 
 # --- ports and scanning ----------------------------------------------------------------------
@@ -281,9 +276,3 @@ def is_tty(stream: TextIO) -> bool:
         return stream.isatty()
     except (AttributeError, ValueError):
         return False
-
-
-def fail(command: str, exc: BringupError, stderr: TextIO | None = None) -> int:
-    """Print ``servoflow COMMAND: message`` and return the exit code."""
-    (stderr or sys.stderr).write(f"servoflow {command}: {exc}\n")
-    return exc.code

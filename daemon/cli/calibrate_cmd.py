@@ -38,14 +38,12 @@ from servoflow.config.edit import FileChanged, update_entries
 from servoflow.config.loader import ConfigError, load_config
 from servoflow.config.schema import JointConfig, RobotConfig
 from servoflow.daemon.cli.bringup import (
-    EXIT_STATE,
-    EXIT_USAGE,
     BringupError,
     daemon_listening,
-    fail,
     is_tty,
     open_checked,
 )
+from servoflow.daemon.cli.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, fail
 from servoflow.drivers.bus import Bus
 from servoflow.drivers.errors import BusError, BusTimeout, CorruptReply, PortGone
 from servoflow.drivers.tables import Model
@@ -369,13 +367,13 @@ def run(args: argparse.Namespace, *, events: Events | None = None, stdin: TextIO
             out.write(f"torque stays off on {', '.join(t.joint.name for t in tracks)}\n")
             if session.aborted:
                 out.write("left without saving; the config is unchanged\n")
-                return EXIT_STATE
+                return EXIT_FAILED
             _save(args, config, session, out)
     except BringupError as exc:
         return fail("calibrate", exc, err)
     except KeyboardInterrupt:
         err.write("\nservoflow calibrate: interrupted; nothing saved (torque stays off)\n")
-        return 130
+        return EXIT_INTERRUPTED
     return 0
 
 

@@ -17,7 +17,8 @@ from typing import TextIO
 from servoflow.config.loader import ConfigError, load_config, remote_endpoints
 from servoflow.config.schema import RobotConfig
 
-EXIT_INVALID = 2  # as `servoflow run` exits for a refused config
+from .errors import EXIT_USAGE
+
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
             err.write(f"{problem}\n")
         count = len(exc.errors)
         err.write(f"servoflow check: {args.config}: refused, {count} problem{_s(count)}\n")
-        return EXIT_INVALID
+        return EXIT_USAGE
     for warning in remote_endpoints(config):
         err.write(f"servoflow check: {args.config}: warning: {warning}\n")
     out.write(f"{args.config}: OK: {summary(config)}\n")

@@ -13,16 +13,13 @@ from collections.abc import Mapping
 from typing import Any
 
 from ..service.control_socket import DaemonNotRunning, request
+from .errors import EXIT_FAILED, EXIT_NOT_RUNNING, EXIT_USAGE, CliError
 
 TIMEOUT = 3.0
 
 
-class CommandError(Exception):
-    """A tuning command failed; the message is for the user as is (exit code attached)."""
-
-    def __init__(self, message: str, code: int = 1) -> None:
-        super().__init__(message)
-        self.code = code
+class CommandError(CliError):
+    """A command talking to the daemon failed; the message is for the user as is."""
 
 
 class ControlClient:
@@ -42,7 +39,7 @@ class ControlClient:
         try:
             return cls(socket_path(args), config=getattr(args, "config", None))
         except ConfigError as exc:
-            raise CommandError(str(exc), 2) from None
+            raise CommandError(str(exc), EXIT_USAGE) from None
 
     def not_running(self) -> str:
         how = f"servoflow run --config {self.config or 'robot.toml'}"
@@ -55,16 +52,16 @@ class ControlClient:
             reply = request(self.path, req, timeout=self.timeout)
         except DaemonNotRunning as exc:
             if os.path.exists(self.path) and not os.access(self.path, os.R_OK | os.W_OK):
-                raise CommandError(str(exc), 3) from None  # permissions: its message says why
-            raise CommandError(self.not_running(), 3) from None
+                raise CommandError(str(exc), EXIT_NOT_RUNNING) from None  # permissions: its message says why
+            raise CommandError(self.not_running(), EXIT_NOT_RUNNING) from None
         except TimeoutError:
-            raise CommandError(f"the daemon on {self.path} did not answer within {self.timeout:g} s", 1) from None
+            raise CommandError(f"the daemon on {self.path} did not answer within {self.timeout:g} s", EXIT_FAILED) from None
         except (OSError, ValueError) as exc:
-            raise CommandError(f"{self.path}: {exc}", 1) from None
+            raise CommandError(f"{self.path}: {exc}", EXIT_FAILED) from None
         if not reply.get("ok"):
             error = str(reply.get("error", "request failed"))
             if error.startswith("cmd: unknown command"):
                 error = (f"the daemon on {self.path} does not know {cmd!r}: it is an older "
                          "servoflow; restart it with this version")
-            raise CommandError(error, 2)
+            raise CommandError(error, EXIT_USAGE)
         return reply

@@ -25,6 +25,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
+from ..base.errors import StartError
+from .errors import fail
 from ..motion.orientation import euler_to_quat
 
 log = logging.getLogger("servoflow.demo")
@@ -151,7 +153,7 @@ def serve_emulator(config: Any, ready: Any, stop: Any, failed: Any) -> None:
         robot.stop()
 
 
-class EmulatorStartError(RuntimeError):
+class EmulatorStartError(StartError, RuntimeError):
     """The emulator child process did not come up (another demo holds the port paths...)."""
 
 
@@ -257,8 +259,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = load_config(path)
     except ConfigError as exc:
-        print(f"servoflow demo: {exc}", file=sys.stderr)
-        return 2
+        return fail("demo", exc)
     for bus in config.buses:
         Path(bus.port).parent.mkdir(parents=True, exist_ok=True)
     Path(config.daemon.control_socket).parent.mkdir(parents=True, exist_ok=True)
@@ -270,9 +271,7 @@ def main(args: argparse.Namespace) -> int:
         with EmulatorProcess(config):
             return _perform(args, config, path, ansi)
     except EmulatorStartError as exc:
-        print(f"servoflow demo: cannot start the emulator: {exc} (is another demo running?)",
-              file=sys.stderr)
-        return 1
+        return fail("demo", exc, context="cannot start the emulator: ", hint=" (is another demo running?)")
 
 
 def _perform(args: argparse.Namespace, config: Any, path: Path, ansi: bool) -> int:
@@ -305,8 +304,7 @@ def _perform(args: argparse.Namespace, config: Any, path: Path, ansi: bool) -> i
     try:
         reason = daemon.run(seconds=args.seconds, on_tick=on_tick)
     except SocketInUse as exc:
-        print(f"servoflow demo: {exc} (another demo or daemon is running)", file=sys.stderr)
-        return 1
+        return fail("demo", exc, hint=" (another demo or daemon is running)")
     except Exception as exc:
         print(f"servoflow demo: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1

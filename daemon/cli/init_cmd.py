@@ -19,14 +19,13 @@ from typing import TextIO
 from servoflow.config.edit import ConfigEditError, create_file_atomically
 from servoflow.config.generate import ScannedServo, generate_config, stable_port
 from servoflow.daemon.cli.bringup import (
-    EXIT_STATE,
     BringupError,
     describe,
-    fail,
     find_servos,
     nothing_found,
     open_checked,
 )
+from servoflow.daemon.cli.errors import EXIT_FAILED, fail
 from servoflow.drivers.errors import BusError
 from servoflow.drivers.scan_cmd import SCAN_ORDER, Found, baud_arg, format_table
 from servoflow.drivers.tables import FAMILIES
@@ -87,7 +86,7 @@ def init(args: argparse.Namespace, out: TextIO, err: TextIO) -> Path:
     except FileExistsError:
         raise BringupError(f"{path} appeared while scanning; nothing written (use --force)") from None
     except ConfigEditError as exc:
-        raise BringupError(str(exc), EXIT_STATE) from None
+        raise BringupError(str(exc), EXIT_FAILED) from None
     joints = ", ".join(f"j{s.id} ({s.model.name})" for s in servos if s.model is not None)
     out.write(f"{protocol} @ {baudrate} bps on {port}: joints {joints}\n")
     return path

@@ -2,7 +2,8 @@
 
 Each subcommand lives in its own module exposing ``register(subparsers)``, which adds a
 parser and sets ``func`` (a callable taking the parsed namespace and returning an exit
-code). Modules are imported only when listed here, so a broken optional dependency in
+code; a :class:`~servoflow.drivers.errors.ServoflowError` it raises becomes a message and
+an exit code through :mod:`.errors`). Modules are imported only when listed here, so a broken optional dependency in
 one command cannot take the others down with it.
 """
 from __future__ import annotations
@@ -75,8 +76,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from servoflow.drivers.errors import ServoflowError
+
+    from .errors import fail
+
     try:
         return int(args.func(args) or 0)
+    except ServoflowError as exc:    # what a command left to us: its message, the table's code
+        return fail(args.command, exc)
     finally:
         if owned:
             signal.pthread_sigmask(signal.SIG_SETMASK, previous)

@@ -8,9 +8,9 @@ the daemon does, for every family, is described in :mod:`servoflow.daemon.servic
 from __future__ import annotations
 
 import argparse
-import sys
 
 from ..service.reboot import LONGEST_REBOOT
+from .errors import fail
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -35,7 +35,6 @@ def main(args: argparse.Namespace) -> int:
         client.timeout = LONGEST_REBOOT
         reply = client.call("reboot", joint=args.joint)
     except CommandError as exc:
-        print(f"servoflow reboot: {exc}", file=sys.stderr)
-        return exc.code
+        return fail("reboot", exc)
     print(reply.get("message", "done"))
     return 0

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TextIO
 
 from .control_client import CommandError, ControlClient
+from .errors import fail
 from .trace import CSV_HEADER, TraceCollector, read_csv, write_csv_rows
 
 POLL_INTERVAL = 0.2
@@ -54,8 +55,7 @@ def _main(name: str, fn: Callable[[argparse.Namespace, TextIO], int], args: argp
     try:
         return fn(args, sys.stdout)
     except CommandError as exc:
-        print(f"servoflow {name}: {exc}", file=sys.stderr)
-        return exc.code
+        return fail(name, exc)
 
 
 def record(args: argparse.Namespace, out: TextIO, *, sleep: Callable[[float], None] = time.sleep,

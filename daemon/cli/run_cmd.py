@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 
 log = logging.getLogger("servoflow.run")
 
@@ -22,19 +21,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from servoflow.config.loader import ConfigError, load_config, remote_endpoints
-    from servoflow.drivers.errors import BusError
+    from servoflow.config.loader import load_config, remote_endpoints
+    from servoflow.drivers.errors import ServoflowError
 
-    from ..service.control_socket import SocketInUse
-    from ..inputs.common import InputStartError
-    from ..loop.loop import StartupError
     from ..service.runtime import Daemon
+    from .errors import fail
 
-    try:
-        config = load_config(args.config)
-    except ConfigError as exc:
-        print(f"servoflow run: {exc}", file=sys.stderr)
-        return 2
+    config = load_config(args.config)     # a refused file: main() says why (exit code 2)
     if not args.verbose:  # -v on the command line wins over the config's log_level
         logging.getLogger().setLevel(getattr(logging, config.daemon.log_level.upper(), logging.INFO))
     for warning in remote_endpoints(config, listening=False):  # inputs warn as they bind
@@ -42,8 +35,7 @@ def main(args: argparse.Namespace) -> int:
     daemon = Daemon(config, control_socket=args.socket)
     try:
         reason = daemon.run(seconds=args.seconds)
-    except (StartupError, BusError, InputStartError, SocketInUse, OSError) as exc:
-        print(f"servoflow run: cannot start: {exc}", file=sys.stderr)
-        return 1
+    except (ServoflowError, OSError) as exc:
+        return fail("run", exc, context="cannot start: ")
     log.info("servoflow run: %s", reason or "stopped")
     return 0

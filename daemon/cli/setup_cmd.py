@@ -22,14 +22,11 @@ from dataclasses import dataclass
 from typing import TextIO
 
 from servoflow.daemon.cli.bringup import (
-    EXIT_STATE,
-    EXIT_USAGE,
     RETURN_DELAY_UNIT_US,
     BringupError,
     confirm,
     describe,
     eeprom_rules,
-    fail,
     find_servos,
     is_tty,
     nothing_found,
@@ -37,6 +34,7 @@ from servoflow.daemon.cli.bringup import (
     return_delay_code,
     write_eeprom,
 )
+from servoflow.daemon.cli.errors import EXIT_FAILED, EXIT_USAGE, fail
 from servoflow.drivers.bus import Bus
 from servoflow.drivers.errors import BusError
 from servoflow.drivers.scan_cmd import Found, baud_arg
@@ -167,7 +165,7 @@ def set_return_delay(args: argparse.Namespace, inp: TextIO, out: TextIO, err: Te
             raise BringupError(f"{question} Not asking: stdin is not a terminal. Add --yes to "
                                "confirm; nothing was changed.", EXIT_USAGE)
         if not confirm(question, inp, out):
-            raise BringupError("cancelled; nothing was changed", EXIT_STATE)
+            raise BringupError("cancelled; nothing was changed", EXIT_FAILED)
     _apply_delays(args.port, todo, code, out)
     out.write(f"done: {len(todo)} servo(s) now wait {args.return_delay} us before replying\n")
 

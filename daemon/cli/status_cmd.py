@@ -42,20 +42,18 @@ def main(args: argparse.Namespace) -> int:
     from servoflow.config.loader import ConfigError
 
     from ..service.control_socket import DaemonNotRunning, request
+    from .errors import fail
 
     try:
         path = socket_path(args)
     except ConfigError as exc:
-        print(f"servoflow status: {exc}", file=sys.stderr)
-        return 2
+        return fail("status", exc)
     try:
         reply = request(path, {"cmd": "status"})
     except DaemonNotRunning as exc:
-        print(f"servoflow status: the daemon is not running: {exc}", file=sys.stderr)
-        return 3
+        return fail("status", exc, context="the daemon is not running: ")
     except (OSError, ValueError) as exc:
-        print(f"servoflow status: {path}: {exc}", file=sys.stderr)
-        return 1
+        return fail("status", exc, context=f"{path}: ")
     if not reply.get("ok"):
         print(f"servoflow status: {reply.get('error', 'error')}", file=sys.stderr)
         return 1

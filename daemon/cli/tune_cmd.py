@@ -24,6 +24,7 @@ from typing import TextIO
 from . import termplot
 from .control_client import CommandError, ControlClient
 from ..motion.params import KNOBS, PRESETS, Params, TuningError, checked, preset, preview_curve
+from .errors import EXIT_INTERRUPTED, fail
 from .formatting import fmt_duration, fmt_num, metrics_line
 from ..motion.response import StepMetrics
 from .trace import Trace, TraceCollector, measure_step, step_window, tracking
@@ -70,11 +71,10 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
     try:
         return run(args, out)
     except CommandError as exc:
-        print(f"servoflow tune: {exc}", file=sys.stderr)
-        return exc.code
+        return fail("tune", exc)
     except KeyboardInterrupt:
         print("servoflow tune: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 # -- pieces -------------------------------------------------------------------------------------

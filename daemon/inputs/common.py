@@ -19,6 +19,7 @@ from servoflow.daemon.loop.targets import (
     parse_json_message,
 )
 
+from ..base.errors import StartError
 from ..base.ratelimit import RateLimitedLog, SourceLimiter
 
 log = logging.getLogger("servoflow.inputs")
@@ -28,7 +29,7 @@ Decoder = Callable[[bytes, TargetSchema, float, str], TargetMessage]
 TimeFn = Callable[[], float]
 
 
-class InputStartError(RuntimeError):
+class InputStartError(StartError, RuntimeError):
     """An input could not start (bind refused, path in use...); names the input."""
 
 

@@ -17,6 +17,8 @@ import re
 
 import numpy as np
 
+from ..base.errors import MessageError
+
 MAX_DEPTH = 32  # levels of arrays/objects; real messages use 4 at most
 
 # With escaped quotes gone a string is a quote, anything but a quote, then a quote or the end of
@@ -26,7 +28,7 @@ _NOT_BRACKET = bytes(b for b in range(256) if b not in b"[]{}")
 _STEP = bytes.maketrans(b"[{]}", b"\x01\x01\xff\xff")  # +1 / -1 as int8
 
 
-class TooDeep(ValueError):
+class TooDeep(MessageError):
     """A JSON document nested deeper than the limit."""
 
     def __init__(self, limit: int) -> None:

@@ -43,6 +43,7 @@ from servoflow.drivers.errors import BusError, UnknownRegister
 from ..workers.process import BusSpec, ProcessBusWorker
 from ..workers.thread import BusWorker
 from ..base.clock import Clock, RealClock
+from ..base.errors import StartError
 from ..motion.follower import SecondOrderFollower
 from ..workers.forkserver import ForkServer
 from .gcpolicy import GcPolicy
@@ -71,7 +72,7 @@ PROFILE_REGISTERS: tuple[str, ...] = (
 )
 
 
-class StartupError(RuntimeError):
+class StartupError(StartError, RuntimeError):
     """The loop cannot start safely (a servo does not answer, an unknown model...)."""
 
 

@@ -31,6 +31,7 @@ import numpy as np
 
 from servoflow.config.schema import DEFAULT_MAX_MESSAGE_BYTES
 
+from ..base.errors import MessageError
 from .jsondepth import TooDeep, check_depth
 
 MAX_SPEED_TURNS_PER_S = 50.0  # 18000 deg/s: far above any hobby servo, below any plausible typo
@@ -57,7 +58,7 @@ class ErrorCode:
     INTERNAL = "internal"  # the decoder failed unexpectedly (a bug, logged as an error)
 
 
-class InputError(ValueError):
+class InputError(MessageError):
     """A rejected input message. `field` is a dotted path ("targets.elbow") or "message"."""
 
     def __init__(self, field: str, reason: str, code: str = ErrorCode.STRUCTURE) -> None:

@@ -11,12 +11,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
+from ..base.errors import RequestError
 from .response import StepMetrics, step_metrics, step_response
 
 KNOBS: tuple[str, ...] = ("f", "zeta", "r")
 
 
-class TuningError(ValueError):
+class TuningError(RequestError, ValueError):
     """A tuning value or request that cannot be applied; the message names field and value."""
 
 

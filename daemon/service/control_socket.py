@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from ..base import socketfile
+from ..base.errors import RequestError, StartError
 from ..inputs.common import LineFramer
 from ..base.ratelimit import RateLimitedLog
 from ..loop.jsondepth import check_depth
@@ -66,11 +67,11 @@ _REQUESTS_PER_TURN = 8
 Handler = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 
 
-class ControlError(Exception):
+class ControlError(RequestError):
     """A request that cannot be served; the message goes back to the client verbatim."""
 
 
-class SocketInUse(OSError):
+class SocketInUse(StartError, OSError):
     """Another daemon answers on the control socket path."""
 
 
@@ -413,5 +414,5 @@ def request(path: str | os.PathLike[str], req: Mapping[str, Any], *, timeout: fl
         sock.close()
 
 
-class DaemonNotRunning(ConnectionError):
+class DaemonNotRunning(RequestError, ConnectionError):
     """Nothing answers on the control socket."""

@@ -55,6 +55,8 @@ from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from ..base.errors import StartError
+
 log = logging.getLogger(__name__)
 
 START_TIMEOUT = 20.0      # seconds for the server to start (imports) and answer a fork
@@ -69,7 +71,7 @@ _BOOT = ("import sys; from servoflow.daemon.workers.forkserver import serve; "
          "sys.exit(serve(int(sys.argv[1]), int(sys.argv[2]), preload=sys.argv[3:]))")
 
 
-class ForkServerError(RuntimeError):
+class ForkServerError(StartError, RuntimeError):
     """The fork server could not start, is gone, or refused to fork a worker."""
 
 

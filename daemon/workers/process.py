@@ -43,7 +43,6 @@ import gc
 import importlib
 import logging
 import math
-import os
 import pickle
 import select
 import signal
