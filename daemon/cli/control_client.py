@@ -1,8 +1,8 @@
 """Talking to a running daemon from the tuning commands: find its socket, ask, explain failures.
 
-The socket is found like ``servoflow status`` finds it (``--socket``, else the config's
-``daemon.control_socket``, else the systemd default); requests go through
-:func:`.control.request`, one connection each (a local Unix socket connects in tens of
+The socket is found by :func:`socket_path`, as ``servoflow status`` finds it (``--socket``,
+else the config's ``daemon.control_socket``, else the systemd default); requests go through
+:func:`~servoflow.daemon.service.control_socket.request`, one connection each (a local Unix socket connects in tens of
 microseconds, and the daemon keeps no per-client state to lose).
 """
 from __future__ import annotations
@@ -22,6 +22,19 @@ class CommandError(CliError):
     """A command talking to the daemon failed; the message is for the user as is."""
 
 
+def socket_path(args: argparse.Namespace) -> str:
+    """The control socket: --socket, else the config's daemon.control_socket, else the default."""
+    if args.socket:
+        return str(args.socket)
+    if args.config:
+        from servoflow.config.loader import load_config
+
+        return load_config(args.config).daemon.control_socket
+    from servoflow.config.schema import DEFAULT_CONTROL_SOCKET
+
+    return DEFAULT_CONTROL_SOCKET
+
+
 class ControlClient:
     """Request/reply with one daemon. Errors become :class:`CommandError` with a clear message."""
 
@@ -33,8 +46,6 @@ class ControlClient:
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ControlClient:
         from servoflow.config.loader import ConfigError
-
-        from .status_cmd import socket_path
 
         try:
             return cls(socket_path(args), config=getattr(args, "config", None))

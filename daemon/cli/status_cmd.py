@@ -25,23 +25,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=main)
 
 
-def socket_path(args: argparse.Namespace) -> str:
-    """The control socket: --socket, else the config's daemon.control_socket, else the default."""
-    if args.socket:
-        return str(args.socket)
-    if args.config:
-        from servoflow.config.loader import load_config
-
-        return load_config(args.config).daemon.control_socket
-    from servoflow.config.schema import DEFAULT_CONTROL_SOCKET
-
-    return DEFAULT_CONTROL_SOCKET
-
-
 def main(args: argparse.Namespace) -> int:
     from servoflow.config.loader import ConfigError
 
     from ..service.control_socket import DaemonNotRunning, request
+    from .control_client import socket_path
     from .errors import fail
 
     try:
