@@ -210,13 +210,6 @@ def verify(bus: Bus, servo_id: int, changes: Sequence[tuple[str, int]]) -> dict[
     return readback
 
 
-def hold_present_position(bus: Bus, servo_id: int) -> None:
-    """Torque on without a jump: the goal becomes the present position first."""
-    present = bus.read_register(servo_id, "present_position")
-    bus.write_register(servo_id, "goal_position", present)
-    bus.write_register(servo_id, "torque_enable", 1)
-
-
 def return_delay_code(us: int) -> int:
     """Return Delay Time register value for ``us`` microseconds (2 us steps, 0..508)."""
     if us < 0 or us % RETURN_DELAY_UNIT_US or us > 254 * RETURN_DELAY_UNIT_US:

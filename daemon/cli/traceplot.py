@@ -6,7 +6,6 @@ matplotlib's Agg canvas (no display needed), imported only when a PNG is asked f
 """
 from __future__ import annotations
 
-import math
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -123,9 +122,3 @@ def check_png_path(path: Path) -> None:
 
     if path.suffix.lower() != ".png":
         raise CommandError(f"--out {path}: expected a .png file name", 2)
-
-
-def fmt_value(value: float, units: str) -> str:
-    if not math.isfinite(value):
-        return "-"
-    return f"{value:.2f} {units}".rstrip()

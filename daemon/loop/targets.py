@@ -176,9 +176,6 @@ class TargetSchema:
     def joint_index(self, name: str) -> int:
         return self._joint_index[name]
 
-    def group_index(self, name: str) -> int:
-        return self._group_index[name]
-
     def is_joint(self, name: str) -> bool:
         return name in self._joint_index
 

@@ -6,7 +6,6 @@ value reads the same wherever it is caught: ``elbow: f must be finite and > 0 (g
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
@@ -94,7 +93,3 @@ def preview_curve(params: Params, samples: int, seconds: float = PREVIEW_SECONDS
     """The unit-step response on a fixed time axis, so presets compare at a glance."""
     t = [seconds * k / (samples - 1) for k in range(samples)]
     return [float(v) for v in step_response(params.f, params.zeta, params.r, t)]
-
-
-def finite_or_none(value: float) -> float | None:
-    return value if math.isfinite(value) else None
