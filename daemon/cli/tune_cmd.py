@@ -19,7 +19,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 from . import termplot
 from .control_client import CommandError, ControlClient
@@ -154,14 +154,34 @@ def render_presets(*, unicode: bool, current: Params | None = None) -> str:
 # -- the command -------------------------------------------------------------------------------
 
 def run(args: argparse.Namespace, out: TextIO) -> int:
-    unicode = termplot.can_encode(out)
     if args.presets:
-        out.write(render_presets(unicode=unicode))
+        out.write(render_presets(unicode=termplot.can_encode(out)))
         return 0
+    name = args.name
+    changes = _checked_args(args)
+    client = ControlClient.from_args(args)
+    info = client.call("get", name=name)
+    params = Params.of(info["params"])
+    if changes:
+        params = _retune(client, name, changes, out)
+    elif not (args.step is not None or args.interactive or args.save):
+        _show(info, name, params, out)
+    if args.save:
+        _save(client, info, name, params, out)
+    if args.step is not None:
+        _step(client, args, name, params, info["units"], out)
+    if args.interactive:
+        from .tune_ui import run_terminal
+
+        return run_terminal(client, info, step=args.step)
+    return 0
+
+
+def _checked_args(args: argparse.Namespace) -> dict[str, float]:
+    """The arguments checked before the daemon is asked anything; returns the changes."""
     if not args.name:
         raise CommandError("give the JOINT (or group) to tune, or --presets to list the presets", 2)
-    name = args.name
-    changes = requested_changes(args, name)
+    changes = requested_changes(args, args.name)
     if args.step is not None and not (math.isfinite(args.step) and args.step != 0):
         raise CommandError(f"--step: expected a finite, non-zero distance, got {args.step}", 2)
     if args.hold is not None and not (math.isfinite(args.hold) and 0 < args.hold <= 30):
@@ -172,53 +192,54 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
         from .traceplot import check_png_path
 
         check_png_path(args.out)
-    client = ControlClient.from_args(args)
-    info = client.call("get", name=name)
-    units = info["units"]
-    kind = info["kind"]
-    params = Params.of(info["params"])
-    if changes:
-        reply = client.call("tune", name=name, **changes)
-        old, params = Params.of(reply["old"]), Params.of(reply["new"])
-        print(change_line(name, old, params) + "  (live)", file=out)
-        print(figures_table([("before", checked(name, old)), ("after", checked(name, params))]), file=out)
-        if "driven_by" in reply:
-            print(f"  note: group {reply['driven_by']!r} drives {name} now (it has an orientation target); "
-                  f"these values apply once {name} gets targets of its own -- tune the group instead",
-                  file=out)
-    elif not (args.step is not None or args.interactive or args.save):
-        saved = Params.of(info["saved"])
-        print(f"{kind} {name}: {params.describe()}" + ("" if saved == params else
-              f"  (the file has {saved.describe()})"), file=out)
-        print(figures_table([("", checked(name, params))]), file=out)
-        if "group" in info:
-            print(f"  note: {name} belongs to group {info['group']!r}; while the group has an "
-                  f"orientation target, the group's values drive it", file=out)
-    if args.save:
-        path = config_path_for(client, info)
-        print(save_params(path, kind, name, params), file=out)
-        started_from = info.get("config")
-        if started_from and os.path.realpath(started_from) != os.path.realpath(path):
-            print(f"  note: the daemon was started from {started_from}, not {path}", file=out)
-    if args.step is not None:
-        hold = args.hold if args.hold is not None else default_hold(params)
-        result = run_step(client, name, args.step, hold)
-        print(step_report(result, params, units), file=out)
-        if args.out is not None:
-            save_step_png(result, params, units, args.out)
-            print(f"  wrote {args.out}", file=out)
-        else:
-            from .traceplot import render_joint, terminal_options
+    return changes
 
-            width, color, uni = terminal_options(out, args.color)
-            j = result.trace.joints[result.joint]
-            print(render_joint(j, units=units, width=width, height=14, color=color, unicode=uni,
-                               title=step_title(result, params, units)), file=out)
-    if args.interactive:
-        from .tune_ui import run_terminal
 
-        return run_terminal(client, info, step=args.step)
-    return 0
+def _retune(client: ControlClient, name: str, changes: dict[str, float], out: TextIO) -> Params:
+    reply = client.call("tune", name=name, **changes)
+    old, params = Params.of(reply["old"]), Params.of(reply["new"])
+    print(change_line(name, old, params) + "  (live)", file=out)
+    print(figures_table([("before", checked(name, old)), ("after", checked(name, params))]), file=out)
+    if "driven_by" in reply:
+        print(f"  note: group {reply['driven_by']!r} drives {name} now (it has an orientation target); "
+              f"these values apply once {name} gets targets of its own -- tune the group instead",
+              file=out)
+    return params
+
+
+def _show(info: dict[str, Any], name: str, params: Params, out: TextIO) -> None:
+    saved = Params.of(info["saved"])
+    print(f"{info['kind']} {name}: {params.describe()}" + ("" if saved == params else
+          f"  (the file has {saved.describe()})"), file=out)
+    print(figures_table([("", checked(name, params))]), file=out)
+    if "group" in info:
+        print(f"  note: {name} belongs to group {info['group']!r}; while the group has an "
+              f"orientation target, the group's values drive it", file=out)
+
+
+def _save(client: ControlClient, info: dict[str, Any], name: str, params: Params, out: TextIO) -> None:
+    path = config_path_for(client, info)
+    print(save_params(path, info["kind"], name, params), file=out)
+    started_from = info.get("config")
+    if started_from and os.path.realpath(started_from) != os.path.realpath(path):
+        print(f"  note: the daemon was started from {started_from}, not {path}", file=out)
+
+
+def _step(client: ControlClient, args: argparse.Namespace, name: str, params: Params, units: str,
+          out: TextIO) -> None:
+    hold = args.hold if args.hold is not None else default_hold(params)
+    result = run_step(client, name, args.step, hold)
+    print(step_report(result, params, units), file=out)
+    if args.out is not None:
+        save_step_png(result, params, units, args.out)
+        print(f"  wrote {args.out}", file=out)
+        return
+    from .traceplot import render_joint, terminal_options
+
+    width, color, uni = terminal_options(out, args.color)
+    j = result.trace.joints[result.joint]
+    print(render_joint(j, units=units, width=width, height=14, color=color, unicode=uni,
+                       title=step_title(result, params, units)), file=out)
 
 
 # -- test steps ------------------------------------------------------------------------------
