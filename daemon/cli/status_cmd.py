@@ -86,7 +86,17 @@ def _table(headers: Sequence[str], rows: Sequence[Sequence[str]], right: set[int
 def render_status(status: Mapping[str, Any], *, bars: bool = False, width: int = 0) -> str:
     """Human-readable status; ``bars`` adds a position bar per joint (the demo's live view);
     ``width`` > 0 cuts lines to fit a terminal."""
-    units = status.get("units", "deg")
+    out = _header(status)
+    for section in (_joints_table(status.get("joints") or [], status.get("units", "deg"), bars),
+                    _buses_table(status.get("buses") or []), _inputs_table(status.get("inputs") or [])):
+        if section:
+            out += ["", *section]
+    lines = [line[:width] if width else line for line in out]
+    return "\n".join(lines) + "\n"
+
+
+def _header(status: Mapping[str, Any]) -> list[str]:
+    """The daemon, its loop's timing and what a reload left to do."""
     out: list[str] = []
     loop = status.get("loop")
     head = f"servoflow {status.get('state', '?')}  pid {status.get('pid', '?')}"
@@ -110,59 +120,64 @@ def render_status(status: Mapping[str, Any], *, bars: bool = False, width: int =
     last = reload.get("last") or {}
     if last.get("error"):
         out.append(f"last reload refused, old config still running: {last['error']}")
-    joints = status.get("joints") or []
-    if joints:
-        rows = []
-        for j in joints:
-            # the safety policy's state when it has one (faulted, offline, limited), then the
-            # servo's own fault words
-            state = j.get("state")
-            notes = [state] if state and state != "ok" else []
-            notes += list(j.get("faults") or [])
-            if j.get("warning"):
-                notes.append(str(j["warning"]))
-            if not notes and not j.get("active", True):
-                notes.append("inactive")
-            faults = ", ".join(notes)
-            row = [
-                j["name"], f"{j.get('bus')}/{j.get('id')}",
-                _f(j.get("target")), _f(j.get("commanded")), _f(j.get("present")),
-                _f(j.get("error"), "{:+.1f}"), _f(j.get("temperature"), "{:.0f}"),
-                _f(j.get("voltage"), "{:.1f}"), faults or "ok",
-            ]
-            if bars:
-                row.append(_bar(j, 24))
-            rows.append(row)
-        headers = ["joint", "bus/id", f"target {units}", "commanded", "present", "error",
-                   "temp C", "volts", "state / faults"] + (["position (min..max; o=commanded, |=target)"] if bars else [])
-        out.append("")
-        out.extend(_table(headers, rows, right={2, 3, 4, 5, 6, 7}))
-    buses = status.get("buses") or []
-    if buses:
-        rows = []
-        for b in buses:
-            wms = b.get("write_ms") or {}
-            lat = b.get("latency_ms") or {}
-            rows.append([
-                b["name"], "up" if b.get("up", True) else "DOWN",
-                str(b.get("writes", 0)), str(b.get("write_errors", 0)),
-                str(b.get("reads", 0)), str(b.get("read_errors", 0)),
-                _f(wms.get("p99"), "{:.2f}"), _f(lat.get("p99"), "{:.2f}"),
-                (b.get("last_error") or "")[:40],
-            ])
-        out.append("")
-        out.extend(_table(["bus", "state", "writes", "write err", "reads", "read err",
-                           "write p99 ms", "in->out p99 ms", "last error"], rows, right={2, 3, 4, 5, 6, 7}))
-    inputs = status.get("inputs") or []
-    if inputs:
-        rows = [[i["name"], str(i.get("address", "")), str(i.get("accepted", 0)),
-                 str(i.get("rejected", 0)), str(i.get("rate_limited", 0)), str(i.get("clamped", 0))]
-                for i in inputs]
-        out.append("")
-        out.extend(_table(["input", "address", "accepted", "rejected", "rate limited", "clamped"],
-                          rows, right={2, 3, 4, 5}))
-    lines = [line[:width] if width else line for line in out]
-    return "\n".join(lines) + "\n"
+    return out
+
+
+def _joints_table(joints: Sequence[Mapping[str, Any]], units: str, bars: bool) -> list[str]:
+    if not joints:
+        return []
+    rows = []
+    for j in joints:
+        # the safety policy's state when it has one (faulted, offline, limited), then the
+        # servo's own fault words
+        state = j.get("state")
+        notes = [state] if state and state != "ok" else []
+        notes += list(j.get("faults") or [])
+        if j.get("warning"):
+            notes.append(str(j["warning"]))
+        if not notes and not j.get("active", True):
+            notes.append("inactive")
+        faults = ", ".join(notes)
+        row = [
+            j["name"], f"{j.get('bus')}/{j.get('id')}",
+            _f(j.get("target")), _f(j.get("commanded")), _f(j.get("present")),
+            _f(j.get("error"), "{:+.1f}"), _f(j.get("temperature"), "{:.0f}"),
+            _f(j.get("voltage"), "{:.1f}"), faults or "ok",
+        ]
+        if bars:
+            row.append(_bar(j, 24))
+        rows.append(row)
+    headers = ["joint", "bus/id", f"target {units}", "commanded", "present", "error",
+               "temp C", "volts", "state / faults"] + (["position (min..max; o=commanded, |=target)"] if bars else [])
+    return _table(headers, rows, right={2, 3, 4, 5, 6, 7})
+
+
+def _buses_table(buses: Sequence[Mapping[str, Any]]) -> list[str]:
+    if not buses:
+        return []
+    rows = []
+    for b in buses:
+        wms = b.get("write_ms") or {}
+        lat = b.get("latency_ms") or {}
+        rows.append([
+            b["name"], "up" if b.get("up", True) else "DOWN",
+            str(b.get("writes", 0)), str(b.get("write_errors", 0)),
+            str(b.get("reads", 0)), str(b.get("read_errors", 0)),
+            _f(wms.get("p99"), "{:.2f}"), _f(lat.get("p99"), "{:.2f}"),
+            (b.get("last_error") or "")[:40],
+        ])
+    return _table(["bus", "state", "writes", "write err", "reads", "read err",
+                   "write p99 ms", "in->out p99 ms", "last error"], rows, right={2, 3, 4, 5, 6, 7})
+
+
+def _inputs_table(inputs: Sequence[Mapping[str, Any]]) -> list[str]:
+    if not inputs:
+        return []
+    rows = [[i["name"], str(i.get("address", "")), str(i.get("accepted", 0)),
+             str(i.get("rejected", 0)), str(i.get("rate_limited", 0)), str(i.get("clamped", 0))]
+            for i in inputs]
+    return _table(["input", "address", "accepted", "rejected", "rate limited", "clamped"],
+                  rows, right={2, 3, 4, 5})
 
 
 def _bar(joint: Mapping[str, Any], width: int) -> str:
