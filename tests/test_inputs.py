@@ -5,6 +5,7 @@ deterministic; a few run the real background threads end to end.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -880,3 +881,27 @@ def test_serve_pass_is_a_no_op_while_a_thread_serves(schema: TargetSchema, inbox
         assert m.stats()["udp"]["served_by"] == "input thread"
     finally:
         m.stop()
+
+
+def test_a_transport_is_one_entry_in_the_table(opened: Callable[..., InputManager], inbox: TargetInbox,
+                                                schema: TargetSchema) -> None:
+    """A new input type needs its factory in the table, nothing in the manager."""
+    from servoflow.daemon.inputs.transports import TRANSPORTS
+    from servoflow.daemon.inputs.udp import DatagramInput
+
+    def key_value(data: bytes, schema: TargetSchema, received: float, source: str):  # type: ignore[no-untyped-def]
+        name, _, value = data.decode().partition("=")
+        return parse_json_message(json.dumps({"targets": {name: float(value)}}).encode(), schema, received, source)
+
+    def toy(spec, schema, inbox, clock, **options):  # type: ignore[no-untyped-def]
+        # key=value datagrams; the address is a UDP one
+        return DatagramInput(dataclasses.replace(spec, type="udp"), schema, inbox, clock,
+                             decoder=key_value, **options)
+
+    m = opened(spec("toy", "127.0.0.1:0"), transports={**TRANSPORTS, "toy": toy})
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(b"elbow=12.5", m.input("toy").address)
+        pump(m, handled(m, "toy", 1))
+    assert inbox.drain().changed_targets(schema) == {"elbow": 12.5}
+    with pytest.raises(InputStartError, match="unknown input type 'toy'"):
+        InputManager([spec("toy", "127.0.0.1:0")], schema, inbox)

@@ -7,24 +7,23 @@ tick (beyond sharing the interpreter).
 """
 from __future__ import annotations
 
-import functools
 import logging
 import select
 import selectors
 import socket
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any
 
-from servoflow.config.schema import DEFAULT_OSC_PREFIX, InputConfig
+from servoflow.config.schema import InputConfig
 from servoflow.daemon.loop.targets import TargetInbox, TargetSchema
 
-from .common import InputStartError, TimeFn, log, time_fn
-from .osc import parse_osc_packet
 from ..base.ratelimit import TokenBucket
+from .common import InputStartError, TimeFn, log, time_fn
 from .serial_input import SerialInput
 from .stream_server import StreamInput
+from .transports import TRANSPORTS, Input, InputFactory
 from .udp import DatagramInput
 
 SWEEP_INTERVAL = 0.25  # seconds between housekeeping passes (slow-client timeouts)
@@ -40,31 +39,25 @@ _LOOP_RECV_BYTES = 1024
 
 
 SocketInput = DatagramInput | StreamInput
-Input = DatagramInput | StreamInput | SerialInput
 
 
 def build_input(spec: InputConfig, schema: TargetSchema, inbox: TargetInbox, clock: TimeFn,
-                logger: logging.Logger = log, **options: Any) -> Input:
-    """One input object for one `[[input]]` entry. `options` go to the transport's constructor."""
-    if spec.type == "udp":
-        return DatagramInput(spec, schema, inbox, clock, logger=logger, **options)
-    if spec.type == "osc":
-        decoder = functools.partial(parse_osc_packet, prefix=spec.prefix or DEFAULT_OSC_PREFIX,
-                                    max_bytes=spec.max_message_bytes)
-        return DatagramInput(spec, schema, inbox, clock, decoder=decoder, logger=logger,
-                             **options)
-    if spec.type in ("tcp", "unix"):
-        return StreamInput(spec, schema, inbox, clock, logger=logger, **options)
-    if spec.type == "serial":
-        return SerialInput(spec, schema, inbox, clock, logger=logger, **options)
-    raise InputStartError(f"{spec.name or spec.bind}: unknown input type {spec.type!r}")
+                logger: logging.Logger = log, *, transports: Mapping[str, InputFactory] = TRANSPORTS,
+                **options: Any) -> Input:
+    """One input object for one `[[input]]` entry, made by its type's entry in `transports`.
+    `options` go to the transport's constructor."""
+    factory = transports.get(spec.type)
+    if factory is None:
+        raise InputStartError(f"{spec.name or spec.bind}: unknown input type {spec.type!r}")
+    return factory(spec, schema, inbox, clock, logger=logger, **options)
 
 
 class InputManager:
     """Owns the inputs of one daemon. `start()`/`stop()`, or drive `poll()` by hand in tests.
 
     `options` maps an input type ("tcp", "serial", ...) to extra constructor keywords for
-    inputs of that type (e.g. {"tcp": {"partial_line_timeout": 5.0}}).
+    inputs of that type (e.g. {"tcp": {"partial_line_timeout": 5.0}}); `transports` says
+    which factory builds each type (:data:`.transports.TRANSPORTS`).
     """
 
     def __init__(
@@ -78,6 +71,7 @@ class InputManager:
         logger: logging.Logger = log,
         select_timeout: float = SWEEP_INTERVAL,
         max_total_rate_hz: float = DEFAULT_MAX_TOTAL_RATE_HZ,
+        transports: Mapping[str, InputFactory] = TRANSPORTS,
     ) -> None:
         self.clock = time_fn(clock)
         self.schema = schema
@@ -86,7 +80,8 @@ class InputManager:
         self.select_timeout = select_timeout
         opts = options or {}
         self.inputs: tuple[Input, ...] = tuple(
-            build_input(spec, schema, inbox, self.clock, logger, **opts.get(spec.type, {}))
+            build_input(spec, schema, inbox, self.clock, logger, transports=transports,
+                        **opts.get(spec.type, {}))
             for spec in inputs
         )
         names = [i.name for i in self.inputs]
