@@ -12,7 +12,7 @@ Every joint is in one state:
 ``ok``       commanded every tick.
 ``faulted``  the servo reports a hardware error (overload, overheating, voltage...): the
              decoded bits are logged, the joint is no longer commanded, the other joints
-             carry on. ``servoflow reboot JOINT`` clears it (:mod:`.reboot_cmd`).
+             carry on. ``servoflow reboot JOINT`` clears it (:mod:`.reboot`).
 ``offline``  its bus port is gone (USB unplugged, adapter reset) or the servo stopped
              answering. The bus worker retries with exponential back-off; when positions come
              back the joint restarts from the *present* position (goal := present and torque

@@ -1,6 +1,6 @@
 """The daemon's side of live tuning: parameters, a trace of recent ticks, and test steps.
 
-Control commands it adds to the daemon's socket (JSON lines, see :mod:`.control`)::
+Control commands it adds to the daemon's socket (JSON lines, see :mod:`.control_socket`)::
 
     {"cmd": "get"}                                  every joint and group with f/zeta/r
     {"cmd": "get", "name": "elbow"}                 one joint or group (also "joint": ...)
@@ -10,7 +10,7 @@ Control commands it adds to the daemon's socket (JSON lines, see :mod:`.control`
     {"cmd": "step", "name": "elbow", "delta": 10, "hold": 1.0}
                                                     target + delta, back after hold seconds
 
-Tuning values are checked by :func:`.presets.checked`, the function the CLI uses, so both
+Tuning values are checked by :func:`servoflow.daemon.motion.params.checked`, the function the CLI uses, so both
 refuse a bad value with the same words. A retune is applied by the loop thread between
 ticks (``ControlLoop.submit``); the follower's ``set_params`` leaves y and y' alone, so the
 joint does not jump.

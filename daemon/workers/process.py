@@ -1,6 +1,6 @@
 """A bus worker in a process of its own, so bus I/O never holds the control loop's GIL.
 
-A :class:`~.bus_worker.BusWorker` thread in the daemon's process runs its drivers' Python
+A :class:`~.thread.BusWorker` thread in the daemon's process runs its drivers' Python
 (packet framing, reply parsing, bookkeeping) under the same interpreter lock as the control
 loop: a loop thread waking for its deadline waits until the worker reaches a blocking system
 call or the switch interval expires. At 500-1000 Hz with two buses that wait dominated the
