@@ -21,17 +21,15 @@ import importlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, overload
+from types import ModuleType
+from typing import Any, overload
 
 from servoflow.drivers.errors import UnknownFamily
 
-if TYPE_CHECKING:
-    from types import ModuleType
-
-    from servoflow.drivers.bus import Bus
-    from servoflow.drivers.sim.emulator.firmware import Firmware
-    from servoflow.drivers.wire.codec import Codec
-    from servoflow.drivers.wire.status_errors import StatusDecoder
+# The registry sits below everything it names (bus.py and the tables look families up here),
+# so it refers to the family's pieces by "module:attr" strings, resolved on first use, and
+# types them loosely: importing their classes, even for annotations only, would make the
+# registry and the modules it names import each other.
 
 __all__ = ["FAMILIES", "SCAN_ORDER", "ServoFamily", "family", "register_family", "unregister_family"]
 
@@ -76,11 +74,11 @@ class ServoFamily:
     fault_latches: bool = False
 
     @property
-    def bus_class(self) -> type[Bus]:
+    def bus_class(self) -> type[Any]:
         return _resolve(self.bus)  # type: ignore[no-any-return]
 
     @property
-    def codec_class(self) -> type[Codec]:
+    def codec_class(self) -> type[Any]:
         return _resolve(self.codec)  # type: ignore[no-any-return]
 
     @property
@@ -88,11 +86,11 @@ class ServoFamily:
         return _resolve(self.framing)  # type: ignore[no-any-return]
 
     @property
-    def status_decoder(self) -> StatusDecoder:
+    def status_decoder(self) -> Any:
         return _resolve(self.status_errors)  # type: ignore[no-any-return]
 
     @property
-    def firmware_class(self) -> type[Firmware]:
+    def firmware_class(self) -> type[Any]:
         return _resolve(self.firmware)  # type: ignore[no-any-return]
 
     @property

@@ -18,7 +18,7 @@ import tomlkit
 
 from servoflow.config import load_config
 from servoflow.config.generate import ScannedServo, generate_config
-from servoflow.daemon import cli
+from servoflow.daemon.cli import main as cli
 from servoflow.drivers import families
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.control_table import FAMILIES, get_family, get_model, models

@@ -8,8 +8,8 @@ import io
 import pytest
 import serial
 
-from servoflow.daemon.cli import build_parser
-from servoflow.daemon import scan_cmd
+from servoflow.daemon.cli.main import build_parser
+from servoflow.daemon.cli import scan_cmd
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.sim.emulator import EmulatedBus
 from servoflow.drivers.errors import PortPermissionDenied
