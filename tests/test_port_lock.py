@@ -18,7 +18,6 @@ import pytest
 from servoflow.daemon.cli import main as cli
 from servoflow.daemon.service.control_socket import request
 from servoflow.daemon.cli.demo_cmd import demo_config_path
-from servoflow.drivers import portlock
 from servoflow.drivers.protocols import portlock
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.sim.emulator import EmulatedBus, EmulatedRobot
