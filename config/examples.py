@@ -1,4 +1,4 @@
-"""The example robots shipped inside the package (config/*.toml)."""
+"""The example robots shipped inside the package (config/examples/*.toml)."""
 from __future__ import annotations
 
 from importlib import resources
@@ -17,7 +17,7 @@ def example_config(name: str) -> Path:
     """Path of the shipped example ``name`` (see :data:`EXAMPLES`)."""
     if name not in EXAMPLES:
         raise KeyError(f"no example config {name!r} (examples: {', '.join(EXAMPLES)})")
-    path = resources.files("servoflow.config").joinpath(f"{name}.toml")
+    path = resources.files("servoflow.config").joinpath("examples", f"{name}.toml")
     return Path(str(path))
 
 

@@ -1,17 +1,16 @@
 """`servoflow demo`: emulator + daemon + an animated target stream, with a live status view.
 
 Everything a real installation has, in one process and with no hardware: the emulator
-serves each bus of ``config/demo.toml`` on a pseudo-terminal linked at the bus's ``port``
+serves each bus of ``config/examples/demo.toml`` on a pseudo-terminal linked at the bus's ``port``
 path, the daemon opens those paths through the vendor SDKs like any USB adapter, and a
 built-in animation sends JSON targets over the config's UDP input at 30 Hz -- slower than
-the loop, as real streams are. ``servoflow status --config config/demo.toml`` works from
+the loop, as real streams are. ``servoflow status --config config/examples/demo.toml`` works from
 another terminal while it runs; so does sending your own targets to the UDP port.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.resources
 import json
 import logging
 import math
@@ -42,7 +41,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "looping animation sent over UDP, and show the live status until Ctrl-C.",
     )
     p.add_argument("--config", "-c", metavar="CONFIG",
-                   help="robot TOML file (default: the packaged config/demo.toml)")
+                   help="robot TOML file (default: the packaged config/examples/demo.toml)")
     p.add_argument("--seconds", type=float, metavar="N", help="stop after N seconds")
     p.add_argument("--no-animation", action="store_true",
                    help="send no targets: drive the robot yourself over the UDP/TCP inputs")
@@ -51,7 +50,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def demo_config_path() -> Path:
-    return Path(str(importlib.resources.files("servoflow.config").joinpath("demo.toml")))
+    from servoflow.config.examples import example_config
+
+    return example_config("demo")
 
 
 # -- the animation ------------------------------------------------------------------------

@@ -3,7 +3,7 @@
 Port recovery: when I/O fails mid-transaction (USB unplug) the transport closes the port
 and the transaction raises :class:`PortGone`. The next call on the bus reopens the same URL
 (a replugged adapter at a stable path, e.g. a ``/dev/serial/by-id`` name or the udev
-symlink from ``config/99-servoflow.rules``) and resets all per-transaction state,
+symlink from ``config/deploy/99-servoflow.rules``) and resets all per-transaction state,
 including the SDK ``is_using`` flag that would otherwise stay stuck at True.
 """
 from __future__ import annotations

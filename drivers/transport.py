@@ -68,7 +68,7 @@ try:
 except ImportError:  # Windows: every port goes through pyserial
     _PosixSerial = None
 
-UDEV_RULE = "config/99-servoflow.rules"
+UDEV_RULE = "config/deploy/99-servoflow.rules"
 
 
 @dataclass(frozen=True)
@@ -442,7 +442,7 @@ def _port_error(url: str, exc: BaseException) -> PortError:
         return PortPermissionDenied(
             url, "permission denied",
             "add yourself to the dialout group: `sudo usermod -aG dialout $USER`, then log out "
-            "and in again (or install config/99-servoflow.rules)",
+            "and in again (or install config/deploy/99-servoflow.rules)",
         )
     if code == errno.ENOENT or "No such file" in text or (dev is not None and not os.path.exists(dev)):
         return PortNotFound(

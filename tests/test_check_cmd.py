@@ -15,7 +15,7 @@ from servoflow.daemon.cli import main
 
 from test_config_files import ROBOT as ONE_JOINT
 
-UNIT = Path(__file__).resolve().parent.parent / "config" / "servoflow.service"
+UNIT = Path(__file__).resolve().parent.parent / "config" / "deploy" / "servoflow.service"
 
 # test_config_files' one-joint robot, with a second joint, two inputs and paths of its own
 ROBOT = (ONE_JOINT.replace("rate_hz = 100", 'rate_hz = 250\ncontrol_socket = "run/control.sock"')

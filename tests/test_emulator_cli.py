@@ -75,7 +75,7 @@ def test_sim_serves_an_ad_hoc_bus_until_sigterm(tmp_path: Path) -> None:
 
 
 def test_sim_serves_a_robot_config_under_a_link_dir(tmp_path: Path) -> None:
-    config = Path(__file__).resolve().parents[1] / "config" / "arm-dynamixel.toml"
+    config = Path(__file__).resolve().parents[1] / "config" / "examples" / "arm-dynamixel.toml"
     proc = start_sim("--config", str(config), "--link-dir", str(tmp_path), "--drop-rate", "0")
     try:
         banner = read_banner(proc, 2)
@@ -142,7 +142,7 @@ def test_sim_run_stops_when_a_signal_comes_while_the_buses_start(tmp_path: Path,
     from servoflow.drivers.emulator import EmulatedBus
 
     config = tmp_path / "robot.toml"
-    source = Path(__file__).resolve().parents[1] / "config" / "arm-dynamixel.toml"
+    source = Path(__file__).resolve().parents[1] / "config" / "examples" / "arm-dynamixel.toml"
     config.write_text(source.read_text())
     starts: list[str] = []
     real_start = EmulatedBus.start

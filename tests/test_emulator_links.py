@@ -20,7 +20,7 @@ from servoflow.drivers.emulator import EmulatedBus, EmulatedRobot, LinkInUse
 
 
 def demo_copy(tmp: Path, head_port: Path | None = None) -> Path:
-    """config/demo.toml with its links in ``tmp`` (the head bus at ``head_port`` if given)."""
+    """config/examples/demo.toml with its links in ``tmp`` (the head bus at ``head_port`` if given)."""
     text = demo_config_path().read_text().replace(":9120", ":0").replace(":9121", ":0")
     if head_port is not None:
         text = text.replace("/tmp/servoflow-demo/head", str(head_port))

@@ -112,7 +112,7 @@ def test_schema_from_config() -> None:
 def test_schema_from_shipped_example_configs(example: str) -> None:
     from servoflow.config.loader import load_config
 
-    cfg = load_config(Path(__file__).resolve().parents[1] / "config" / example)
+    cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "examples" / example)
     s = TargetSchema.from_config(cfg)
     assert s.joint_names == tuple(j.name for j in cfg.joints)
     assert s.group_joints == {g.name: tuple(g.joints) for g in cfg.groups}

@@ -1,6 +1,6 @@
 """A daemon on the emulator for the tuning tests: the demo robot (a Dynamixel 2.0 arm and a
 Feetech head with an orientation group, each bus on its own pseudo-terminal), started from a
-copy of config/demo.toml in a temporary folder, so --save has a real, commented file to edit.
+copy of config/examples/demo.toml in a temporary folder, so --save has a real, commented file to edit.
 No target stream runs: the tests send what they need."""
 from __future__ import annotations
 
