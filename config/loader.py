@@ -23,6 +23,7 @@ from typing import Any
 from servoflow.config import schema as s
 from servoflow.config.schema import RobotConfig
 from servoflow.drivers import tables
+from servoflow.drivers.errors import ServoflowError
 from servoflow.drivers.units import JointUnits
 
 # The follower's integrators (servoflow.daemon.follower.SecondOrderFollower.INTEGRATORS);
@@ -67,8 +68,11 @@ class ConfigProblem:
         return f"{self.file}: {self.key}: {self.reason}" if self.key else f"{self.file}: {self.reason}"
 
 
-class ConfigError(ValueError):
+class ConfigError(ServoflowError, ValueError):
     """A config file was refused. ``errors`` lists every problem; str() shows them all.
+
+    A :class:`~servoflow.drivers.errors.ServoflowError` (the config branch of the one root)
+    that is still the ValueError it always was, so older ``except ValueError`` keeps working.
 
     ``ConfigError(file, key, reason)`` builds a one-problem error; ``ConfigError.of(problems)``
     one with several. ``file``/``key``/``reason`` are those of the first problem.
