@@ -29,5 +29,10 @@ bench: $(STAMP)
 	$(BIN)/python bench/loop.py
 	$(BIN)/python bench/soak.py --seconds 60   # a short soak; bench/README.md figures come from longer runs
 
+# Rewrite the tables of docs/reference/config.md from the settings table (config/settings.py).
+.PHONY: config-reference
+config-reference: $(STAMP)
+	$(BIN)/python -c 'from servoflow.config.reference import update_page; update_page("docs/reference/config.md")'
+
 clean:
 	rm -rf $(VENV) build *.egg-info

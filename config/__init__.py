@@ -1,4 +1,6 @@
-"""servoflow.config: config schema and loader, example robots, systemd unit, udev rules."""
+"""servoflow.config: every config key once (``settings``), the schema and loader built from it,
+edits, diffs, ``servoflow init``'s generator and the reference page's tables; the example
+robots (``examples/``), the systemd unit and udev rule (``deploy/``)."""
 from __future__ import annotations
 
 from servoflow.config.diff import Change, ConfigDiff, diff_configs

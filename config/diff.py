@@ -3,7 +3,8 @@
 A SIGHUP reload validates the new file, then asks :func:`diff_configs` what changed.
 Tuning, limits, caps, park poses, thresholds and safety policy apply live (the loop keeps the
 follower state continuous, so nothing jumps); anything that touches buses, ports, ids,
-models, offsets, the loop rate, the inputs or the set of joints needs a restart.
+models, offsets, the loop rate, the inputs or the set of joints needs a restart. Which is
+which is each key's ``reload`` in :mod:`servoflow.config.settings`.
 :meth:`ConfigDiff.apply_live` gives the config the daemon then runs: the old one with only
 the live changes applied, so restart-only edits wait for the restart instead of half-applying.
 """
@@ -14,17 +15,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from servoflow.config.schema import RobotConfig, SafetyConfig
-
-# Fields a running daemon applies without restarting; everything else needs a restart.
-LIVE_DAEMON: frozenset[str] = frozenset({"stale_after", "log_level"})
-LIVE_JOINT: frozenset[str] = frozenset(
-    {"f", "zeta", "r", "min", "max", "max_velocity", "max_acceleration", "approach_velocity", "park",
-     "temperature", "voltage"}
-)
-LIVE_GROUP: frozenset[str] = frozenset({"f", "zeta", "r"})
-# Policy, timeouts and thresholds: all of [safety].
-LIVE_SAFETY: frozenset[str] = frozenset(f.name for f in dataclasses.fields(SafetyConfig))
+from servoflow.config.schema import RobotConfig
+from servoflow.config.settings import live_keys
 
 
 @dataclass(frozen=True)
@@ -103,13 +95,15 @@ class ConfigDiff:
 
 def diff_configs(old: RobotConfig, new: RobotConfig) -> ConfigDiff:
     """Classify every difference between ``old`` and ``new`` as live or restart-needed."""
+    # What applies live is the settings table's "live" keys; a sub-table (thresholds) is
+    # live or not as a whole.
     changes: list[tuple[bool, Change]] = []
-    changes += _compare("daemon", None, old.daemon, new.daemon, LIVE_DAEMON)
-    changes += _compare("safety", None, old.safety, new.safety, LIVE_SAFETY)
-    changes += _entries("bus", old.buses, new.buses, frozenset())
-    changes += _entries("joint", old.joints, new.joints, LIVE_JOINT)
-    changes += _entries("group", old.groups, new.groups, LIVE_GROUP)
-    changes += _entries("input", old.inputs, new.inputs, frozenset())
+    changes += _compare("daemon", None, old.daemon, new.daemon, live_keys("daemon"))
+    changes += _compare("safety", None, old.safety, new.safety, live_keys("safety"))
+    changes += _entries("bus", old.buses, new.buses, live_keys("bus"))
+    changes += _entries("joint", old.joints, new.joints, live_keys("joint"))
+    changes += _entries("group", old.groups, new.groups, live_keys("group"))
+    changes += _entries("input", old.inputs, new.inputs, live_keys("input"))
     for section, attr in (("joint", "joints"), ("bus", "buses"), ("group", "groups")):
         before = tuple(e.name for e in getattr(old, attr))
         after = tuple(e.name for e in getattr(new, attr))

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import tomlkit
 
+from servoflow.config import settings
 from servoflow.config.loader import parse_config
 from servoflow.config.schema import DEFAULT_CONTROL_SOCKET
 from servoflow.drivers.tables import Model
@@ -112,6 +113,29 @@ def _f(value: float) -> str:
     return repr(float(value))
 
 
+_TABLE_DEFAULT: object = object()
+
+
+def _key(path: str, value: object = _TABLE_DEFAULT, comment: str | None = None) -> str:
+    """The line setting the key at ``path`` ("daemon.stale_after"): to the settings table's
+    default and with its comment (a choice's values first) unless told otherwise."""
+    st = settings.setting(path)
+    value = st.default if value is _TABLE_DEFAULT else value
+    if comment is None:
+        comment = st.short
+        if st.choices:
+            comment = " | ".join(st.choices) + (f" ({comment})" if comment else "")
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, str):
+        text = _s(value)
+    elif isinstance(value, float):
+        text = _f(value)
+    else:
+        text = str(value)
+    return _line(f"{st.name} = {text}", comment)
+
+
 def generate_config(
     protocol: str,
     port: str,
@@ -136,66 +160,80 @@ def generate_config(
     seen_at = scanned_port or port
     rate = suggest_rate(protocol, baudrate, len(known))
     wire_ms = goal_write_bytes(protocol, len(known)) * 10.0 / baudrate * 1e3
-    first = known[0].id
-    out: list[str] = []
-    add = out.append
-    add(f"# Robot config written by `servoflow init` on {stamp} from a scan of {seen_at}\n")
-    add(f"# ({protocol} @ {baudrate} bps): {len(known)} servo(s), ids "
-        f"{', '.join(str(s.id) for s in known)}.\n")
-    add("#\n# Next steps:\n")
-    add("#   1. rename the joints (j1, j2...) after what they move, e.g. name = \"elbow\"\n")
-    add(f"#   2. servoflow calibrate --config {out_name}    # centres (offset) and ranges (min/max)\n")
-    add(f"#   3. servoflow run --config {out_name}          # then stream targets to the input below\n")
-    add("#\n# Angles are in `units`. A joint's angle 0 is the servo's centre tick plus `offset`;\n")
-    add("# `invert = true` turns the direction round. min/max are the joint's soft limits: the\n")
-    add("# daemon never sends a servo beyond them.\n\n")
-
-    add("[daemon]\n")
-    add(_line(f"rate_hz = {rate}", f"goal write {wire_ms:.2f} ms per tick at {baudrate} bps"))
-    add(_line(f"units = {_s(units)}", "deg or rad"))
-    add(_line(f"control_socket = {_s(control_socket)}", "`servoflow status` talks to the daemon here"))
-    add(_line("stale_after = 0.5", "seconds without new targets before on_stale applies"))
-    add("\n[safety]\n")
-    add(_line('on_stop = "hold"', "hold | release | park (park needs `park` on every joint)"))
-    add(_line('on_stale = "hold"', "hold | park"))
-
-    add("\n[[bus]]\n")
-    add(_line(f"name = {_s(bus_name)}"))
-    add(_line(f"protocol = {_s(protocol)}"))
     port_note = f"{seen_at} when scanned; this name survives replugging" if port != seen_at else ""
-    add(_line(f"port = {_s(port)}", port_note))
-    add(_line(f"baudrate = {baudrate}"))
-    add(_line("feedback_hz = 50", "present positions read back this often"))
-
-    for s in known:
-        assert s.model is not None
-        lo, hi, note = joint_limits(s.model, s.limits, units)
-        fw = f", firmware {s.firmware}" if s.firmware is not None else ""
-        add(f"\n# id {s.id}: {s.model.name} (model number {s.model_number}{fw})\n")
-        add("[[joint]]\n")
-        add(_line(f"name = {_s(f'j{s.id}')}", "rename me" if s.id == first else ""))
-        add(_line(f"bus = {_s(bus_name)}"))
-        add(_line(f"id = {s.id}"))
-        add(_line(f"model = {_s(s.model.name)}"))
-        add(_line(f"min = {_f(lo)}", note if s.id == first or "full range" in note else ""))
-        add(_line(f"max = {_f(hi)}"))
-        add(_line("offset = 0.0", "`servoflow calibrate` measures this" if s.id == first else ""))
-        add(_line("invert = false"))
-        add(_line(f"f = {_f(DEFAULT_F)}", "Hz: how quickly the joint follows" if s.id == first else ""))
-        add(_line(f"zeta = {_f(DEFAULT_ZETA)}", "damping: 1 = no overshoot, < 1 springy" if s.id == first else ""))
-        add(_line(f"r = {_f(DEFAULT_R)}", "response: > 0 leads the target, < 0 winds up" if s.id == first else ""))
-
-    for s in unknown:
-        add(f"\n# id {s.id} answered with model number {s.model_number}, which servoflow has no\n")
-        add("# control table for; it is left out. Add a [[joint]] for it by hand once its model\n")
-        add("# is supported.\n")
-
-    add("\n# Targets as JSON, e.g.\n")
-    add(f"#   echo '{{\"targets\": {{\"j{first}\": 10}}}}' | nc -u -w0 {udp_bind.rsplit(':', 1)[0]} "
-        f"{udp_bind.rsplit(':', 1)[1]}\n")
-    add("[[input]]\n")
-    add(_line('type = "udp"'))
-    add(_line(f"bind = {_s(udp_bind)}", "loopback only: other machines cannot send targets"))
-    text = "".join(out)
+    text = "".join((
+        _header(f"{stamp} from a scan of {seen_at}", f"{protocol} @ {baudrate} bps", known, out_name),
+        "[daemon]\n",
+        _line(f"rate_hz = {rate}", f"goal write {wire_ms:.2f} ms per tick at {baudrate} bps"),
+        _key("daemon.units", units),
+        _key("daemon.control_socket", control_socket),
+        _key("daemon.stale_after"),
+        "\n[safety]\n",
+        _key("safety.on_stop"),
+        _key("safety.on_stale"),
+        "\n[[bus]]\n",
+        _line(f"name = {_s(bus_name)}"),
+        _line(f"protocol = {_s(protocol)}"),
+        _line(f"port = {_s(port)}", port_note),
+        _line(f"baudrate = {baudrate}"),
+        _key("bus.feedback_hz"),
+        *(_joint(s, bus_name, units, explain=i == 0) for i, s in enumerate(known)),
+        *(_left_out(s) for s in unknown),
+        _udp_input(udp_bind, f"j{known[0].id}"),
+    ))
     parse_config(text, out_name)  # the loader's verdict, before anything is written
     return text
+
+
+def _header(when: str, bus: str, known: Sequence[ScannedServo], out_name: str) -> str:
+    return (
+        f"# Robot config written by `servoflow init` on {when}\n"
+        f"# ({bus}): {len(known)} servo(s), ids {', '.join(str(s.id) for s in known)}.\n"
+        "#\n# Next steps:\n"
+        "#   1. rename the joints (j1, j2...) after what they move, e.g. name = \"elbow\"\n"
+        f"#   2. servoflow calibrate --config {out_name}    # centres (offset) and ranges (min/max)\n"
+        f"#   3. servoflow run --config {out_name}          # then stream targets to the input below\n"
+        "#\n# Angles are in `units`. A joint's angle 0 is the servo's centre tick plus `offset`;\n"
+        "# `invert = true` turns the direction round. min/max are the joint's soft limits: the\n"
+        "# daemon never sends a servo beyond them.\n\n"
+    )
+
+
+def _joint(s: ScannedServo, bus_name: str, units: str, *, explain: bool) -> str:
+    """The ``[[joint]]`` of one servo; the first one (``explain``) comments its keys."""
+    assert s.model is not None
+    lo, hi, note = joint_limits(s.model, s.limits, units)
+    fw = f", firmware {s.firmware}" if s.firmware is not None else ""
+    comment = None if explain else ""  # None: the settings table's comment
+    return "".join((
+        f"\n# id {s.id}: {s.model.name} (model number {s.model_number}{fw})\n",
+        "[[joint]]\n",
+        _line(f"name = {_s(f'j{s.id}')}", "rename me" if explain else ""),
+        _line(f"bus = {_s(bus_name)}"),
+        _line(f"id = {s.id}"),
+        _line(f"model = {_s(s.model.name)}"),
+        _line(f"min = {_f(lo)}", note if explain or "full range" in note else ""),
+        _line(f"max = {_f(hi)}"),
+        _key("joint.offset", comment=comment),
+        _key("joint.invert"),
+        _key("joint.f", DEFAULT_F, comment),
+        _key("joint.zeta", DEFAULT_ZETA, comment),
+        _key("joint.r", DEFAULT_R, comment),
+    ))
+
+
+def _left_out(s: ScannedServo) -> str:
+    return (f"\n# id {s.id} answered with model number {s.model_number}, which servoflow has no\n"
+            "# control table for; it is left out. Add a [[joint]] for it by hand once its model\n"
+            "# is supported.\n")
+
+
+def _udp_input(bind: str, joint: str) -> str:
+    host, _, port = bind.rpartition(":")
+    return "".join((
+        "\n# Targets as JSON, e.g.\n",
+        f"#   echo '{{\"targets\": {{\"{joint}\": 10}}}}' | nc -u -w0 {host} {port}\n",
+        "[[input]]\n",
+        _line('type = "udp"'),
+        _line(f"bind = {_s(bind)}", "loopback only: other machines cannot send targets"),
+    ))

@@ -1,5 +1,9 @@
 """Read and validate a robot TOML file into a :class:`~servoflow.config.schema.RobotConfig`.
 
+Every key's type, range, allowed values and default come from the settings table
+(:mod:`servoflow.config.settings`); each section below is a loop over its keys, plus the
+checks that relate one key or entry to another.
+
 Validation happens entirely here, before anything moves: a file with any problem is refused
 with a :class:`ConfigError` listing every problem found (not just the first), each naming the
 file, the key path (``joint[2] 'elbow'.max``) and the reason. Config files are data only:
@@ -21,15 +25,15 @@ from pathlib import Path
 from typing import Any
 
 from servoflow.config import schema as s
+from servoflow.config import settings
 from servoflow.config.schema import RobotConfig
+from servoflow.config.settings import INTEGRATORS, Setting
 from servoflow.drivers import tables
 from servoflow.drivers.errors import ServoflowError
 from servoflow.drivers.units import JointUnits
 
-# The follower's integrators (servoflow.daemon.follower.SecondOrderFollower.INTEGRATORS);
-# listed here so that loading a config never imports the daemon. tests/test_config.py
-# checks the two lists agree.
-INTEGRATORS: tuple[str, ...] = ("exact", "pole-matching", "semi-implicit", "backward-euler")
+__all__ = ["INTEGRATORS", "MAX_CONFIG_BYTES", "ConfigError", "ConfigProblem", "load_config",
+           "parse_config", "read_config_file", "remote_endpoints", "toml_syntax_error"]
 
 # Words people type for our keys; offered before difflib's closest spelling.
 _ALIASES: Mapping[str, str] = {
@@ -54,6 +58,7 @@ _ALIASES: Mapping[str, str] = {
 }
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]{0,63}")
 _MISSING = object()
+_FROM_TABLE: Any = object()
 
 
 @dataclass(frozen=True)
@@ -379,6 +384,60 @@ class _Table:
             return None
         return _Table(self.ctx, value, path or self.key(key))
 
+    def get(self, st: Setting, default: Any = _FROM_TABLE, **bounds: float | None) -> Any:
+        """The value of ``st``'s key checked as the settings table says: its kind, range,
+        choices and check (``bounds`` narrow the range where another key or the transport
+        does); its default when absent (``default`` overrides that: a robot-wide value)."""
+        if default is _FROM_TABLE:
+            default = None if st.required else st.default
+        limits = {"above": st.above, "at_least": st.at_least, "at_most": st.at_most, **bounds}
+        key, required = st.name, st.required
+        value: Any
+        if st.kind == "number":
+            value = self.number(key, default, required=required, **limits)
+        elif st.kind == "integer":
+            lo, hi = limits["at_least"], limits["at_most"]
+            value = self.integer(key, default, required=required, lo=None if lo is None else int(lo),
+                                 hi=None if hi is None else int(hi))
+        elif st.kind == "choice":
+            value = self.string(key, default, required=required, choices=st.choices)
+        elif st.kind in ("string", "path"):
+            value = self.string(key, default, required=required)
+        elif st.kind == "boolean":
+            value = self.boolean(key, default)
+        elif st.kind == "name" and (required or self.has(key)):
+            value = self.name(key)
+        elif st.kind == "name":
+            self.raw(key)  # a known key, for suggestions
+            value = default
+        else:
+            raise TypeError(f"{st.path} is a {st.kind}: its section reads it itself")
+        if value is not None and st.check is not None and (reason := st.check(value)):
+            self.error(key, reason)
+            return None
+        if value is not None and st.kind == "path":
+            return self.ctx.resolve(value)
+        return value
+
+    def read(self, section: str, special: Mapping[str, Callable[[dict[str, Any]], Any]] | None = None,
+             base: object | None = None) -> dict[str, Any]:
+        """Every key of ``section``, in table order: ``special[key](values so far)`` where
+        the section reads a key itself, else :meth:`get`, defaulting to ``base``'s value
+        (the robot-wide thresholds under a joint's own) when one is given."""
+        values: dict[str, Any] = {}
+        for st in settings.section(section):
+            if special is not None and st.name in special:
+                values[st.name] = special[st.name](values)
+            else:
+                values[st.name] = self.get(st, _FROM_TABLE if base is None else getattr(base, st.name))
+        return values
+
+    def failed(self, section: str, values: Mapping[str, Any]) -> bool:
+        """Whether a key of ``section`` that is required, or was given, has no valid value
+        (its problem is recorded already)."""
+        return any(values[st.name] is None and (st.required or self.has(st.name))
+                   for st in settings.section(section))
+
     def finish(self) -> None:
         """Report every key no getter asked for."""
         for key in self.data:
@@ -440,44 +499,23 @@ class _Parser:
     # -- sections -----------------------------------------------------------------------
 
     def daemon(self, t: _Table) -> s.DaemonConfig | None:
-        lo, hi = s.DEFAULT_RATE_LIMITS
-        values = dict(
-            rate_hz=t.number("rate_hz", required=True, at_least=lo, at_most=hi),
-            units=t.string("units", "deg", choices=s.UNITS),
-            control_socket=t.string("control_socket", s.DEFAULT_CONTROL_SOCKET),
-            stale_after=t.number("stale_after", 0.5, above=0.0),
-            target_mode=t.string("target_mode", "extrapolate", choices=s.TARGET_MODES),
-            integrator=t.string("integrator", "exact", choices=INTEGRATORS),
-            log_level=t.string("log_level", "info", choices=s.LOG_LEVELS),
-            servo_profile=t.boolean("servo_profile", False),
-            realtime_priority=t.integer("realtime_priority", 0, lo=0, hi=99),
-            input_service=t.string("input_service", "auto", choices=s.INPUT_SERVICES),
-        )
+        values = t.read("daemon")
         t.finish()
-        if any(v is None for v in values.values()):
+        if t.failed("daemon", values):
             return None
-        values["control_socket"] = self.ctx.resolve(values["control_socket"])
-        return s.DaemonConfig(**values)  # type: ignore[arg-type]
+        return s.DaemonConfig(**values)
 
     def buses(self, items: list[_Table], daemon: s.DaemonConfig | None) -> tuple[s.BusConfig, ...]:
         out: list[s.BusConfig] = []
         names: dict[str, str] = {}
         ports: dict[str, str] = {}
+        rate = daemon.rate_hz if daemon is not None else None
         for t in items:
-            name = t.name()
-            protocol = t.string("protocol", required=True, choices=s.PROTOCOLS)
-            port = t.string("port", required=True)
-            baudrate = t.integer("baudrate", required=True, lo=1)
-            rate = daemon.rate_hz if daemon is not None else None
-            feedback = t.number("feedback_hz", None, above=0.0)
-            if feedback is not None and rate is not None and feedback > rate:
-                t.error("feedback_hz", f"must be at most daemon.rate_hz ({rate:g}), got {feedback!r}")
-                feedback = None
-            worker = t.string("worker", "auto", choices=s.BUS_WORKERS)
-            allow_remote = t.boolean("allow_remote", False)
+            values = t.read("bus", {"feedback_hz": lambda _: self.feedback_hz(t, rate)})
             t.finish()
-            if port is not None and not _url_stays_local(t, "port", port, allow_remote, "bus"):
-                port = None
+            name, port = values["name"], values["port"]
+            if port is not None and not _url_stays_local(t, "port", port, values["allow_remote"], "bus"):
+                port = values["port"] = None
             if name is not None:
                 if name in names:
                     t.error("name", f"duplicate bus name (also {names[name]})")
@@ -486,15 +524,22 @@ class _Parser:
                 if port in ports:
                     t.error("port", f"already used by {ports[port]}; one bus per port")
                 ports.setdefault(port, t.path)
-            if None in (name, protocol, port, baudrate, worker, allow_remote) or (
-                    t.has("feedback_hz") and feedback is None):
-                continue
-            if feedback is None:
-                feedback = min(50.0, rate) if rate is not None else 50.0
-            out.append(s.BusConfig(name=name, protocol=protocol, port=port,  # type: ignore[arg-type]
-                                   baudrate=baudrate, feedback_hz=feedback,  # type: ignore[arg-type]
-                                   worker=worker, allow_remote=allow_remote))  # type: ignore[arg-type]
+            if not t.failed("bus", values):
+                out.append(s.BusConfig(**values))
         return tuple(out)
+
+    @staticmethod
+    def feedback_hz(t: _Table, rate: float | None) -> float | None:
+        """At most the loop rate; when not given, the table's default or the loop rate if lower."""
+        st = settings.setting("bus.feedback_hz")
+        if not t.has(st.name):
+            t.raw(st.name)
+            return min(st.default, rate) if rate is not None else st.default
+        feedback = t.get(st)
+        if feedback is not None and rate is not None and feedback > rate:
+            t.error(st.name, f"must be at most daemon.rate_hz ({rate:g}), got {feedback!r}")
+            return None
+        return feedback
 
     def joints(
         self,
@@ -508,73 +553,89 @@ class _Parser:
         out: list[s.JointConfig] = []
         ids: dict[tuple[str, int], str] = {}
         checked_bauds: set[tuple[str, str]] = set()
+        temperature = safety.temperature if safety else s.TemperatureLimits()
+        voltage = safety.voltage if safety else s.VoltageLimits()
+        id_setting, park_setting = settings.setting("joint.id"), settings.setting("joint.park")
+
+        def bus_of(values: Mapping[str, Any]) -> s.BusConfig | None:
+            return bus_by_name.get(values["bus"] or "")
+
+        def servo_id(t: _Table, bus: s.BusConfig | None) -> int | None:
+            if bus is None:
+                return t.get(id_setting)
+            return t.get(id_setting, at_most=tables.get_family(bus.protocol).max_id)
+
         for t in items:
-            name = t.name()
-            bus_name = t.string("bus", required=True)
-            bus = bus_by_name.get(bus_name) if bus_name is not None else None
-            if bus_name is not None and bus_name not in declared_buses:
-                t.error("bus", f"no bus named {bus_name!r}{_suggest(bus_name, declared_buses)}"
-                        f" (buses: {', '.join(sorted(declared_buses)) or 'none'})")
-            max_id = tables.get_family(bus.protocol).max_id if bus is not None else 253
-            servo_id = t.integer("id", required=True, lo=0, hi=max_id)
-            model = self.model(t, bus)
-            lo = t.number("min", required=True)
-            hi = t.number("max", required=True)
-            if lo is not None and hi is not None and not hi > lo:
-                t.error("max", f"must be greater than min ({lo!r}), got {hi!r}")
-            values = dict(
-                offset=t.number("offset", 0.0),
-                invert=t.boolean("invert", False),
-                f=t.number("f", required=True, above=0.0),
-                zeta=t.number("zeta", required=True, at_least=0.0),
-                r=t.number("r", required=True),
-            )
-            optional = dict(
-                max_velocity=t.number("max_velocity", above=0.0),
-                max_acceleration=t.number("max_acceleration", above=0.0),
-                approach_velocity=t.number("approach_velocity", above=0.0),
-                period=t.number("period", above=0.0),
-                park=t.number("park"),
-            )
-            vmax, approach = optional["max_velocity"], optional["approach_velocity"]
-            if vmax is not None and approach is not None and approach > vmax:
-                t.error("approach_velocity", f"must be at most max_velocity ({vmax:g}), got {approach!r}")
-            park = optional["park"]
-            if park is not None and lo is not None and hi is not None and not lo <= park <= hi:
-                t.error("park", f"must be within min and max ({lo!r} .. {hi!r}), got {park!r}")
-            temperature = self.temperature(t.table("temperature"),
-                                           safety.temperature if safety else s.TemperatureLimits())
-            voltage = self.voltage(t.table("voltage"), safety.voltage if safety else s.VoltageLimits())
+            values = t.read("joint", {
+                "bus": lambda _: self.joint_bus(t, declared_buses),
+                "id": lambda v: servo_id(t, bus_of(v)),
+                "model": lambda v: self.model(t, bus_of(v)),
+                "max": lambda v: self.joint_max(t, v["min"]),
+                "park": lambda v: self.joint_bounds(t, v, t.get(park_setting)),
+                "temperature": lambda _: self.temperature(t.table("temperature"), temperature),
+                "voltage": lambda _: self.voltage(t.table("voltage"), voltage),
+            })
+            bus, model, lo, hi = bus_of(values), values["model"], values["min"], values["max"]
             t.finish()
-            if name is not None:
-                if name in self.labels:
-                    t.error("name", f"duplicate joint name (also {self.labels[name]})")
-                self.labels.setdefault(name, t.path)
-            if bus is not None and servo_id is not None:
-                other = ids.setdefault((bus.name, servo_id), t.path)
-                if other != t.path:
-                    t.error("id", f"duplicate id {servo_id} on bus {bus.name!r} (also {other})")
-            if model is not None and bus is not None and (bus.name, model.name) not in checked_bauds:
-                checked_bauds.add((bus.name, model.name))
-                if bus.baudrate not in model.baud_codes.values():
-                    rates = ", ".join(str(b) for b in sorted(model.baud_codes.values()))
-                    t.error("model", f"{model.name} cannot talk at bus {bus.name!r} baudrate "
-                            f"{bus.baudrate} (it supports {rates})")
-            required = (name, bus, servo_id, lo, hi, temperature, voltage, *values.values())
-            if (any(v is None for v in required) or (t.has("model") and model is None)
-                    or any(optional[k] is None and t.has(k) for k in optional) or not hi > lo):  # type: ignore[operator]
+            self.joint_clashes(t, values["name"], bus, values["id"], model, ids, checked_bauds)
+            if t.failed("joint", values) or bus is None or not hi > lo:
                 continue
-            if model is not None and optional["period"] is None and daemon is not None:
-                self.physical_range(t, model, lo, hi, values["offset"], values["invert"],  # type: ignore[arg-type]
-                                    daemon.units)
-            out.append(s.JointConfig(name=name, bus=bus.name, id=servo_id,  # type: ignore[arg-type,union-attr]
-                                     model=model.name if model else None, min=lo, max=hi,
-                                     temperature=temperature, voltage=voltage,
-                                     **values, **optional))  # type: ignore[arg-type]
+            if model is not None and values["period"] is None and daemon is not None:
+                self.physical_range(t, model, lo, hi, values["offset"], values["invert"], daemon.units)
+            out.append(s.JointConfig(**{**values, "bus": bus.name,
+                                        "model": model.name if model else None}))
         return tuple(out)
 
+    @staticmethod
+    def joint_bounds(t: _Table, values: Mapping[str, Any], park: float | None) -> float | None:
+        """``park``, once the keys read before it are: the bounds one key of a joint sets
+        another (the approach within the velocity cap, the park pose within the limits)."""
+        lo, hi, vmax, approach = (values[k] for k in ("min", "max", "max_velocity",
+                                                      "approach_velocity"))
+        if vmax is not None and approach is not None and approach > vmax:
+            t.error("approach_velocity", f"must be at most max_velocity ({vmax:g}), got {approach!r}")
+        if park is not None and lo is not None and hi is not None and not lo <= park <= hi:
+            t.error("park", f"must be within min and max ({lo!r} .. {hi!r}), got {park!r}")
+        return park
+
+    def joint_clashes(self, t: _Table, name: str | None, bus: s.BusConfig | None, number: int | None,
+                      model: tables.Model | None, ids: dict[tuple[str, int], str],
+                      checked_bauds: set[tuple[str, str]]) -> None:
+        """What a joint must not share with the joints before it (a name, an id on its bus),
+        and that its model speaks its bus's rate (checked once per bus and model)."""
+        if name is not None:
+            if name in self.labels:
+                t.error("name", f"duplicate joint name (also {self.labels[name]})")
+            self.labels.setdefault(name, t.path)
+        if bus is not None and number is not None:
+            other = ids.setdefault((bus.name, number), t.path)
+            if other != t.path:
+                t.error("id", f"duplicate id {number} on bus {bus.name!r} (also {other})")
+        if model is not None and bus is not None and (bus.name, model.name) not in checked_bauds:
+            checked_bauds.add((bus.name, model.name))
+            if bus.baudrate not in model.baud_codes.values():
+                rates = ", ".join(str(b) for b in sorted(model.baud_codes.values()))
+                t.error("model", f"{model.name} cannot talk at bus {bus.name!r} baudrate "
+                        f"{bus.baudrate} (it supports {rates})")
+
+    @staticmethod
+    def joint_bus(t: _Table, declared_buses: set[str]) -> str | None:
+        bus_name: str | None = t.get(settings.setting("joint.bus"))
+        if bus_name is not None and bus_name not in declared_buses:
+            t.error("bus", f"no bus named {bus_name!r}{_suggest(bus_name, declared_buses)}"
+                    f" (buses: {', '.join(sorted(declared_buses)) or 'none'})")
+        return bus_name
+
+    @staticmethod
+    def joint_max(t: _Table, lo: float | None) -> float | None:
+        """``max``; one not above ``min`` is reported here and the joint is skipped later."""
+        hi: float | None = t.get(settings.setting("joint.max"))
+        if lo is not None and hi is not None and not hi > lo:
+            t.error("max", f"must be greater than min ({lo!r}), got {hi!r}")
+        return hi
+
     def model(self, t: _Table, bus: s.BusConfig | None) -> tables.Model | None:
-        name = t.string("model")
+        name = t.get(settings.setting("joint.model"))
         if name is None:
             return None
         found: dict[str, tables.Model] = {}
@@ -612,32 +673,31 @@ class _Parser:
     def temperature(self, t: _Table | None, base: s.TemperatureLimits) -> s.TemperatureLimits | None:
         if t is None:
             return base
-        warn = t.number("warn", base.warn)
-        limit = t.number("limit", base.limit)
-        action = t.string("action", base.action, choices=s.LIMIT_ACTIONS)
+        values = t.read("safety.temperature", base=base)
         t.finish()
-        if action is None or (t.has("warn") and warn is None) or (t.has("limit") and limit is None):
+        if t.failed("safety.temperature", values):
             return None
+        warn, limit = values["warn"], values["limit"]
         if warn is not None and limit is not None and not warn < limit:
             t.error("limit", f"must be greater than warn ({warn!r}), got {limit!r}")
             return None
-        return s.TemperatureLimits(warn=warn, limit=limit, action=action)
+        return s.TemperatureLimits(**values)
 
     def voltage(self, t: _Table | None, base: s.VoltageLimits) -> s.VoltageLimits | None:
         if t is None:
             return base
-        order = ("limit_below", "warn_below", "warn_above", "limit_above")
-        levels = {k: t.number(k, getattr(base, k), above=0.0) for k in order}
-        action = t.string("action", base.action, choices=s.LIMIT_ACTIONS)
+        values = t.read("safety.voltage", base=base)
         t.finish()
-        if action is None or any(levels[k] is None and t.has(k) for k in order):
+        if t.failed("safety.voltage", values):
             return None
-        ordered = [(k, v) for k, v in levels.items() if v is not None]
-        for (k1, v1), (k2, v2) in zip(ordered, ordered[1:]):
+        # The levels, lowest first as the table lists them, must rise.
+        levels = [(st.name, values[st.name]) for st in settings.section("safety.voltage")
+                  if st.kind == "number" and values[st.name] is not None]
+        for (k1, v1), (k2, v2) in zip(levels, levels[1:]):
             if not v1 < v2:
                 t.error(k2, f"must be greater than {k1} ({v1!r}), got {v2!r}")
                 return None
-        return s.VoltageLimits(action=action, **levels)
+        return s.VoltageLimits(**values)
 
     def groups(self, items: list[_Table], joints: tuple[s.JointConfig, ...],
                declared_joints: set[str]) -> tuple[s.GroupConfig, ...]:
@@ -646,31 +706,26 @@ class _Parser:
         names: set[str] = set()
         out: list[s.GroupConfig] = []
         for t in items:
-            name = t.name()
-            if name is not None:
-                if name in names:
-                    t.error("name", "duplicate group name")
-                elif name in declared_joints:
-                    t.error("name", f"{name!r} is already a joint name; targets share one namespace")
-                names.add(name)
-            members = self.group_joints(t, declared_joints, owner)
-            euler = t.string("euler", required=True)
-            if euler is not None and not _valid_euler(euler):
-                t.error("euler", "must be three axes from x, y, z with no axis twice in a row "
-                        f"(e.g. 'zyx' yaw-pitch-roll, 'zxz'), got {euler!r}")
-                euler = None
-            values = dict(
-                f=t.number("f", required=True, above=0.0),
-                zeta=t.number("zeta", required=True, at_least=0.0),
-                r=t.number("r", required=True),
-                method=t.string("method", "geodesic", choices=s.QUATERNION_METHODS),
-            )
+            values = t.read("group", {
+                "name": lambda _: self.group_name(t, names, declared_joints),
+                "joints": lambda _: self.group_joints(t, declared_joints, owner),
+            })
             t.finish()
-            if None in (name, members, euler, *values.values()) or not set(members) <= valid_joints:  # type: ignore[arg-type]
+            if t.failed("group", values) or not set(values["joints"]) <= valid_joints:
                 continue
-            out.append(s.GroupConfig(name=name, joints=members, euler=euler,  # type: ignore[arg-type]
-                                     **values))  # type: ignore[arg-type]
+            out.append(s.GroupConfig(**values))
         return tuple(out)
+
+    @staticmethod
+    def group_name(t: _Table, names: set[str], declared_joints: set[str]) -> str | None:
+        name: str | None = t.get(settings.setting("group.name"))
+        if name is not None:
+            if name in names:
+                t.error("name", "duplicate group name")
+            elif name in declared_joints:
+                t.error("name", f"{name!r} is already a joint name; targets share one namespace")
+            names.add(name)
+        return name
 
     def group_joints(self, t: _Table, declared_joints: set[str],
                      owner: dict[str, str]) -> tuple[str, ...] | None:
@@ -705,31 +760,11 @@ class _Parser:
         endpoints: dict[tuple[str, str], str] = {}
         bus_ports = {b.port: b.name for b in buses}
         for t in items:
-            kind = t.string("type", required=True, choices=s.INPUT_TYPES)
-            bind = t.string("bind", required=True)
-            explicit_name: str | None = ""
-            if t.has("name"):
-                explicit_name = t.name()
-            else:
-                t.raw("name")  # a known key, for suggestions
-            allow_remote = t.boolean("allow_remote", False)
-            cap = 65507 if kind in ("udp", "osc") else 1 << 20  # 65507: largest UDP payload
-            values: dict[str, Any] = dict(
-                max_message_bytes=t.integer("max_message_bytes", s.DEFAULT_MAX_MESSAGE_BYTES,
-                                            lo=64, hi=cap),
-                max_rate_hz=t.number("max_rate_hz", 1000.0, above=0.0),
-                max_connections=self.only_for(t, kind, s.STREAM_INPUTS, "max_connections", 8,
-                                              lambda: t.integer("max_connections", 8, lo=1, hi=1024)),
-                idle_timeout=self.only_for(t, kind, s.STREAM_INPUTS, "idle_timeout",
-                                           s.DEFAULT_IDLE_TIMEOUT,
-                                           lambda: t.number("idle_timeout", s.DEFAULT_IDLE_TIMEOUT,
-                                                            above=0.0)),
-                baudrate=self.only_for(t, kind, ("serial",), "baudrate", None,
-                                       lambda: t.integer("baudrate", s.DEFAULT_SERIAL_INPUT_BAUD, lo=1)),
-                prefix=self.only_for(t, kind, ("osc",), "prefix", None,
-                                     lambda: self.osc_prefix(t) or s.DEFAULT_OSC_PREFIX),
-            )
+            values: dict[str, Any] = {}
+            for st in settings.section("input"):  # "type" first: the other keys depend on it
+                values[st.name] = self.input_value(t, st, values.get("type"))
             t.finish()
+            kind, bind, allow_remote = values["type"], values["bind"], values["allow_remote"]
             if kind is None or bind is None:
                 continue
             try:
@@ -737,74 +772,63 @@ class _Parser:
             except ValueError as e:
                 t.error("bind", str(e))
                 continue
-            if kind == "unix":
+            transport = settings.INPUT_TRANSPORTS[kind]
+            if transport.bind == "socket":
                 bind = self.ctx.resolve(bind)
                 if daemon is not None and bind == daemon.control_socket:
                     t.error("bind", "is the control socket's path (daemon.control_socket)")
-            if kind == "serial" and bind in bus_ports:
-                t.error("bind", f"is the port of bus {bus_ports[bind]!r}")
-            if kind == "serial" and not _url_stays_local(t, "bind", bind, allow_remote, "input"):
-                continue
+            if transport.bind == "serial":
+                if bind in bus_ports:
+                    t.error("bind", f"is the port of bus {bus_ports[bind]!r}")
+                if not _url_stays_local(t, "bind", bind, allow_remote, "input"):
+                    continue
             if where.host is not None and not s.is_loopback(where.host) and allow_remote is False:
                 t.error("bind", f"{where.host!r} is not a loopback address, so other machines could "
                         "drive the robot; set allow_remote = true on this input if that is intended")
-            endpoint = ("udp" if kind in ("udp", "osc") else kind, bind)
+            endpoint = (transport.endpoint, bind)
             if where.port != 0:  # port 0: the OS picks a free port each time
                 if endpoint in endpoints:
                     t.error("bind", f"already used by {endpoints[endpoint]}")
                 endpoints.setdefault(endpoint, t.path)
+            explicit_name = values["name"]
             name = explicit_name or f"{kind} {bind}"
             if explicit_name is not None and name in names:
                 t.error("name", f"duplicate input name {name!r}")
             names.add(name)
-            if explicit_name is None or allow_remote is None or any(
-                    v is None and t.has(k) for k, v in values.items()):
-                continue
-            out.append(s.InputConfig(type=kind, bind=bind, name=name, allow_remote=allow_remote,
-                                     **values))
+            if not t.failed("input", values):
+                out.append(s.InputConfig(**{**values, "bind": bind, "name": name}))
         return tuple(out)
 
     @staticmethod
-    def only_for(t: _Table, kind: str | None, kinds: Sequence[str], key: str, default: Any,
-                 get: Callable[[], Any]) -> Any:
-        """``get()`` for inputs of ``kinds``; elsewhere the key is refused and ``default`` used."""
-        if kind is None or kind in kinds:
-            return get()
-        if t.raw(key) is not _MISSING:
-            t.error(key, f"only applies to {' and '.join(kinds)} inputs, this one is {kind}")
+    def input_value(t: _Table, st: Setting, kind: str | None) -> Any:
+        """``st`` for an input of type ``kind``, capped by what the transport carries; a key
+        the transport does not take is refused and holds its unset value."""
+        if st.takes(kind):
+            transport = settings.INPUT_TRANSPORTS.get(kind) if kind is not None else None
+            cap = transport.at_most.get(st.name) if transport is not None else None
+            return t.get(st) if cap is None else t.get(st, at_most=cap)
+        if t.raw(st.name) is not _MISSING:
+            t.error(st.name, f"only applies to {' and '.join(st.inputs or ())} inputs, this one is {kind}")
             return None
-        return default
-
-    @staticmethod
-    def osc_prefix(t: _Table) -> str | None:
-        prefix = t.string("prefix")
-        if prefix is not None and not re.fullmatch(r"(/[A-Za-z0-9_.-]+)+", prefix):
-            t.error("prefix", f"must be an OSC address like '/servoflow' (no trailing '/'), "
-                    f"got {prefix!r}")
-            return None
-        return prefix
+        return st.field_default
 
     def safety(self, t: _Table | None, daemon: s.DaemonConfig | None) -> s.SafetyConfig | None:
         defaults = s.SafetyConfig()
         if t is None:
             return defaults
-        values = dict(
-            on_stop=t.string("on_stop", defaults.on_stop, choices=s.STOP_ACTIONS),
-            on_stale=t.string("on_stale", defaults.on_stale, choices=s.STALE_ACTIONS),
-            park_after=t.number("park_after", defaults.park_after, above=0.0),
-            park_timeout=t.number("park_timeout", defaults.park_timeout, above=0.0),
-        )
-        temperature = self.temperature(t.table("temperature"), defaults.temperature)
-        voltage = self.voltage(t.table("voltage"), defaults.voltage)
+        values = t.read("safety", {
+            "temperature": lambda _: self.temperature(t.table("temperature"), defaults.temperature),
+            "voltage": lambda _: self.voltage(t.table("voltage"), defaults.voltage),
+        })
         t.finish()
-        if any(v is None for v in values.values()) or temperature is None or voltage is None:
+        if t.failed("safety", values):
             return None
         park_after = values["park_after"]
-        if values["on_stale"] == "park" and daemon is not None and park_after <= daemon.stale_after:  # type: ignore[operator]
+        if values["on_stale"] == "park" and daemon is not None and park_after <= daemon.stale_after:
             t.error("park_after", f"must be greater than daemon.stale_after ({daemon.stale_after!r}) "
                     f"for on_stale = 'park', got {park_after!r}")
             return None
-        return s.SafetyConfig(temperature=temperature, voltage=voltage, **values)  # type: ignore[arg-type]
+        return s.SafetyConfig(**values)
 
     def park_poses(self, safety: s.SafetyConfig, joints: tuple[s.JointConfig, ...]) -> None:
         policy = next((f"safety.{k} = 'park'" for k in ("on_stop", "on_stale")
@@ -844,7 +868,7 @@ def remote_endpoints(config: RobotConfig, *, listening: bool = True) -> tuple[st
             out.append(f"bus {b.name!r}: port {b.port!r} connects to {host}: whoever controls "
                        "that end drives the servos")
     for i in config.inputs:
-        if i.type == "serial":
+        if settings.INPUT_TRANSPORTS[i.type].bind == "serial":
             host = s.port_host(i.bind)
             if host is not None and not s.is_loopback(host):
                 out.append(f"input {i.name!r}: {i.bind!r} connects to {host}: whoever controls "
@@ -858,8 +882,3 @@ def remote_endpoints(config: RobotConfig, *, listening: bool = True) -> tuple[st
 def _declared(items: list[_Table]) -> set[str]:
     """Names given in a section, valid entries or not."""
     return {t.data["name"] for t in items if isinstance(t.data.get("name"), str)}
-
-
-def _valid_euler(order: str) -> bool:
-    return (len(order) == 3 and set(order) <= set("xyz") and order[0] != order[1]
-            and order[1] != order[2])

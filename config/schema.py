@@ -1,8 +1,9 @@
-"""The robot config as values: frozen dataclasses with the documented defaults.
+"""The robot config as values: frozen dataclasses whose defaults come from the settings table.
 
 A robot is one TOML file; ``servoflow.config.loader`` turns it into a :class:`RobotConfig`
 after validating everything. The dataclasses can also be built directly (tests, `servoflow
-init`), so every optional field carries its default here and nowhere else.
+init`), so every optional field carries its default, taken from
+:mod:`servoflow.config.settings` (where each key is defined once).
 
 Angles (``min``, ``max``, ``offset``, ``park``, ``period``) are in the robot's ``units``;
 velocities and accelerations are per second in the same units. Temperatures are degrees
@@ -20,68 +21,60 @@ import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from servoflow.drivers.tables import FAMILIES as PROTOCOLS
+from servoflow.config.settings import (
+    BUS_WORKERS,
+    DEFAULT_APPROACH_DEG_S,
+    INPUT_SERVICES,
+    INPUT_TRANSPORTS,
+    INPUT_TYPES,
+    INTEGRATORS,
+    LIMIT_ACTIONS,
+    LOG_LEVELS,
+    LOOP_INPUTS_HZ,
+    PROCESS_WORKER_HZ,
+    PROTOCOLS,
+    QUATERNION_METHODS,
+    STALE_ACTIONS,
+    STOP_ACTIONS,
+    TARGET_MODES,
+    UNITS,
+    default,
+    setting,
+)
 
-UNITS: tuple[str, ...] = ("deg", "rad")
-INPUT_TYPES: tuple[str, ...] = ("udp", "tcp", "unix", "osc", "serial")
-NETWORK_INPUTS: tuple[str, ...] = ("udp", "tcp", "osc")
-STREAM_INPUTS: tuple[str, ...] = ("tcp", "unix")  # connection-oriented: max_connections applies
-TARGET_MODES: tuple[str, ...] = ("extrapolate", "interpolate")
-LOG_LEVELS: tuple[str, ...] = ("debug", "info", "warning", "error")
-BUS_WORKERS: tuple[str, ...] = ("auto", "process", "thread")
-# From this loop rate up, "auto" bus workers run as processes: below it a worker thread's
-# share of the interpreter lock costs the loop little (bench/README.md, "Control loop").
-PROCESS_WORKER_HZ = 400.0
-INPUT_SERVICES: tuple[str, ...] = ("auto", "loop", "thread")
-# From this loop rate up, "auto" socket inputs are served by the control loop thread between
-# ticks: below it a selector thread taking the interpreter lock when a message arrives costs
-# the loop little.
-LOOP_INPUTS_HZ = 400.0
-STOP_ACTIONS: tuple[str, ...] = ("hold", "release", "park")
-STALE_ACTIONS: tuple[str, ...] = ("hold", "park")
-LIMIT_ACTIONS: tuple[str, ...] = ("hold", "release")
-QUATERNION_METHODS: tuple[str, ...] = ("geodesic", "linear")
+__all__ = [
+    "BUS_WORKERS", "DEFAULT_APPROACH_DEG_S", "DEFAULT_CONTROL_SOCKET", "DEFAULT_MAX_MESSAGE_BYTES",
+    "DEFAULT_OSC_PREFIX", "DEFAULT_SERIAL_INPUT_BAUD", "INPUT_SERVICES", "INPUT_TYPES", "INTEGRATORS", "LIMIT_ACTIONS",
+    "LOG_LEVELS", "LOOP_INPUTS_HZ", "PROCESS_WORKER_HZ", "PROTOCOLS", "QUATERNION_METHODS",
+    "STALE_ACTIONS", "STOP_ACTIONS", "TARGET_MODES", "UNITS",
+    "Bind", "BusConfig", "DaemonConfig", "GroupConfig", "InputConfig", "JointConfig", "RobotConfig",
+    "SafetyConfig", "TemperatureLimits", "VoltageLimits",
+    "default_approach_velocity", "is_loopback", "parse_bind", "port_host",
+]
 
-# Matches the systemd unit's RuntimeDirectory=servoflow, so `servoflow tune` run from a
-# shell finds a daemon started by systemd without being told where.
-DEFAULT_CONTROL_SOCKET = "/run/servoflow/control.sock"
-DEFAULT_RATE_LIMITS = (1.0, 2000.0)  # rate_hz range we accept; beyond 2 kHz no bus keeps up
-DEFAULT_MAX_MESSAGE_BYTES = 4096
-DEFAULT_IDLE_TIMEOUT = 60.0  # seconds a tcp/unix client may send nothing before it is dropped
-DEFAULT_SERIAL_INPUT_BAUD = 115_200
-DEFAULT_OSC_PREFIX = "/servoflow"
-# How fast a joint found outside its limits (at start, when its bus comes back, after a reload
-# narrowed them) is brought inside, when its ``approach_velocity`` is not set: slow enough to
-# watch and to stop by hand, and never faster than the joint's max_velocity.
-DEFAULT_APPROACH_DEG_S = 20.0
+# Named for the daemon modules that need them; the values live in the settings table.
+DEFAULT_CONTROL_SOCKET: str = default("daemon.control_socket")
+DEFAULT_MAX_MESSAGE_BYTES: int = default("input.max_message_bytes")
+DEFAULT_SERIAL_INPUT_BAUD: int = setting("input.baudrate").default
+DEFAULT_OSC_PREFIX: str = setting("input.prefix").default
 
+
+# Each field's default (and what it means) is the settings table's entry of the same name.
 
 @dataclass(frozen=True, kw_only=True)
 class DaemonConfig:
     """``[daemon]``: the control loop and how it treats the target stream."""
 
     rate_hz: float
-    units: str = "deg"
-    control_socket: str = DEFAULT_CONTROL_SOCKET
-    stale_after: float = 0.5
-    # How a target stream slower than the loop feeds the follower (servoflow.daemon.stream):
-    # "extrapolate" adds no latency, "interpolate" trades one input period for smoothness.
-    target_mode: str = "extrapolate"
-    # One vectorised follower serves the whole robot, so the integrator is robot-wide.
-    integrator: str = "exact"
-    log_level: str = "info"
-    # False: zero the servos' own profile velocity/acceleration at start so the motion is
-    # the follower's alone. True: leave whatever the servos have configured.
-    servo_profile: bool = False
-    # SCHED_FIFO priority (1-99) for the loop thread (bus workers one below) where the
-    # process is permitted it (root, or LimitRTPRIO / CAP_SYS_NICE in the unit); 0 = off.
-    # Opt-in: a real-time thread that misbehaves can starve a small robot computer.
-    realtime_priority: int = 0
-    # Who serves the socket inputs (udp, osc, tcp, unix): "thread", a selector thread of
-    # their own; "loop", the control loop thread in one bounded pass a tick, so a message
-    # never takes the interpreter lock from the loop at a moment it cannot choose; "auto":
-    # "loop" from LOOP_INPUTS_HZ up. Serial inputs always have a reader thread.
-    input_service: str = "auto"
+    units: str = default("daemon.units")
+    control_socket: str = default("daemon.control_socket")
+    stale_after: float = default("daemon.stale_after")
+    target_mode: str = default("daemon.target_mode")
+    integrator: str = default("daemon.integrator")
+    log_level: str = default("daemon.log_level")
+    servo_profile: bool = default("daemon.servo_profile")
+    realtime_priority: int = default("daemon.realtime_priority")
+    input_service: str = default("daemon.input_service")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,33 +85,29 @@ class BusConfig:
     protocol: str
     port: str
     baudrate: int
-    feedback_hz: float = 50.0
-    # "process": the bus's worker runs in a forked process of its own (no interpreter lock
-    # shared with the control loop, about 12 MB more memory); "thread": in the daemon's process; "auto":
-    # a process from PROCESS_WORKER_HZ up (daemon/bus_process.py, docs/design/threads-and-processes.md).
-    worker: str = "auto"
-    # A port URL that reaches another machine (socket://, rfc2217://) must say so explicitly.
-    allow_remote: bool = False
+    feedback_hz: float = default("bus.feedback_hz")
+    worker: str = default("bus.worker")  # daemon/bus_process.py runs "process" workers
+    allow_remote: bool = default("bus.allow_remote")
 
 
 @dataclass(frozen=True, kw_only=True)
 class TemperatureLimits:
     """Servo temperature thresholds (degrees Celsius); None disables that level."""
 
-    warn: float | None = 55.0
-    limit: float | None = 65.0
-    action: str = "hold"
+    warn: float | None = default("safety.temperature.warn")
+    limit: float | None = default("safety.temperature.limit")
+    action: str = default("safety.temperature.action")
 
 
 @dataclass(frozen=True, kw_only=True)
 class VoltageLimits:
     """Servo supply voltage thresholds (volts); off unless configured (supplies differ)."""
 
-    warn_below: float | None = None
-    limit_below: float | None = None
-    warn_above: float | None = None
-    limit_above: float | None = None
-    action: str = "hold"
+    warn_below: float | None = default("safety.voltage.warn_below")
+    limit_below: float | None = default("safety.voltage.limit_below")
+    warn_above: float | None = default("safety.voltage.warn_above")
+    limit_above: float | None = default("safety.voltage.limit_above")
+    action: str = default("safety.voltage.action")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,21 +121,20 @@ class JointConfig:
     name: str
     bus: str
     id: int
-    model: str | None = None  # None: detected by ping at start
+    model: str | None = default("joint.model")  # None: detected by ping at start
     min: float
     max: float
-    offset: float = 0.0
-    invert: bool = False
+    offset: float = default("joint.offset")
+    invert: bool = default("joint.invert")
     f: float
     zeta: float
     r: float
-    max_velocity: float | None = None
-    max_acceleration: float | None = None
-    # Speed (units/s) at which a joint outside its limits is brought inside; None:
-    # DEFAULT_APPROACH_DEG_S in the robot's units, or max_velocity when that is lower.
-    approach_velocity: float | None = None
-    period: float | None = None  # continuous rotation: wrap targets modulo period
-    park: float | None = None  # pose for the park policies
+    max_velocity: float | None = default("joint.max_velocity")
+    max_acceleration: float | None = default("joint.max_acceleration")
+    # None: default_approach_velocity(units), or max_velocity when that is lower.
+    approach_velocity: float | None = default("joint.approach_velocity")
+    period: float | None = default("joint.period")
+    park: float | None = default("joint.park")
     temperature: TemperatureLimits = field(default_factory=TemperatureLimits)
     voltage: VoltageLimits = field(default_factory=VoltageLimits)
 
@@ -172,7 +160,7 @@ class GroupConfig:
     f: float
     zeta: float
     r: float
-    method: str = "geodesic"
+    method: str = default("group.method")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -180,19 +168,20 @@ class InputConfig:
     """``[[input]]``: one target source.
 
     ``bind`` is ``host:port`` (udp, tcp, osc; ``[v6addr]:port`` for IPv6, port 0 lets the OS
-    choose), a socket path (unix) or a serial port / pyserial URL (serial).
+    choose), a socket path (unix) or a serial port / pyserial URL (serial). A key only some
+    transports take holds its ``unset`` value on the others (``baudrate`` None on udp).
     """
 
     type: str
     bind: str
-    name: str = ""  # for status and logs; the loader fills "<type> <bind>" when absent
-    allow_remote: bool = False  # a non-loopback network bind must say so explicitly
-    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
-    max_connections: int = 8  # tcp and unix
-    idle_timeout: float = DEFAULT_IDLE_TIMEOUT  # tcp and unix: drop a client silent this long (s)
-    max_rate_hz: float = 1000.0  # messages per second per source; excess is dropped, counted
-    baudrate: int | None = None  # serial only (default 115200)
-    prefix: str | None = None  # osc only: address prefix (default "/servoflow")
+    name: str = default("input.name")  # the loader fills "<type> <bind>" when absent
+    allow_remote: bool = default("input.allow_remote")
+    max_message_bytes: int = default("input.max_message_bytes")
+    max_connections: int = default("input.max_connections")
+    idle_timeout: float = default("input.idle_timeout")
+    max_rate_hz: float = default("input.max_rate_hz")
+    baudrate: int | None = default("input.baudrate")
+    prefix: str | None = default("input.prefix")
 
     @property
     def host(self) -> str | None:
@@ -217,10 +206,10 @@ class SafetyConfig:
     ``park_timeout`` bounds a park move before release (SIGTERM must finish in 2 s).
     """
 
-    on_stop: str = "hold"
-    on_stale: str = "hold"
-    park_after: float = 10.0
-    park_timeout: float = 1.5
+    on_stop: str = default("safety.on_stop")
+    on_stale: str = default("safety.on_stale")
+    park_after: float = default("safety.park_after")
+    park_timeout: float = default("safety.park_timeout")
     temperature: TemperatureLimits = field(default_factory=TemperatureLimits)
     voltage: VoltageLimits = field(default_factory=VoltageLimits)
 
@@ -277,10 +266,11 @@ def parse_bind(kind: str, bind: str) -> Bind:
     """Split ``bind`` for an input of type ``kind``; ValueError says what is wrong."""
     if not bind.strip():
         raise ValueError("must not be empty")
-    if kind in ("unix", "serial"):
-        return Bind(path=bind)
-    if kind not in NETWORK_INPUTS:
+    transport = INPUT_TRANSPORTS.get(kind)
+    if transport is None:
         raise ValueError(f"unknown input type {kind!r}")
+    if transport.bind != "address":
+        return Bind(path=bind)
     if bind.startswith("["):
         host, sep, rest = bind[1:].partition("]")
         if not sep or not rest.startswith(":"):
