@@ -905,3 +905,12 @@ def test_a_transport_is_one_entry_in_the_table(opened: Callable[..., InputManage
     assert inbox.drain().changed_targets(schema) == {"elbow": 12.5}
     with pytest.raises(InputStartError, match="unknown input type 'toy'"):
         InputManager([spec("toy", "127.0.0.1:0")], schema, inbox)
+
+
+def test_every_configurable_input_type_has_a_transport_and_no_more() -> None:
+    """The config's input types (config.settings) and the daemon's transport table name the
+    same transports: a type the loader accepts always has something to build it."""
+    from servoflow.config.settings import INPUT_TYPES
+    from servoflow.daemon.inputs.transports import TRANSPORTS
+
+    assert sorted(TRANSPORTS) == sorted(INPUT_TYPES)
