@@ -42,6 +42,7 @@ from servoflow.daemon.response import (
     step_metrics,
     step_response,
 )
+from servoflow.daemon.wrap import Periods
 
 
 def __getattr__(name: str) -> object:
@@ -101,19 +102,12 @@ def _joint_count(values: dict[str, ArrayLike]) -> int:
     return n
 
 
-def _periods(period: float | Sequence[float | None] | None, n: int) -> Array:
-    """Per-joint wrap period; 0.0 marks a joint that does not wrap."""
+def _periods(period: float | Sequence[float | None] | None, n: int) -> Periods:
+    """Per-joint wrap periods (:mod:`.wrap`'s encoding: 0.0 for a joint that does not wrap)."""
     if period is None:
-        return np.zeros(n)
+        return Periods.of(None, n)
     raw: list[float | None] = [period] if isinstance(period, (int, float)) else list(period)
-    p = _per_joint("period", [math.nan if v is None else float(v) for v in raw], n)
-    p = np.broadcast_to(p, (n,)).copy()
-    given = ~np.isnan(p)
-    bad = np.flatnonzero(given & ~(np.isfinite(p) & (p > 0)))
-    if bad.size:
-        i = int(bad[0])
-        raise ValueError(f"joint {i}: period must be finite and > 0, or None (got {p[i]!r})")
-    return np.where(given, p, 0.0)
+    return Periods.of(_per_joint("period", [math.nan if v is None else float(v) for v in raw], n), n)
 
 
 class SecondOrderFollower:
@@ -151,9 +145,8 @@ class SecondOrderFollower:
         if period is not None and not isinstance(period, (int, float)):
             sized["period"] = [0.0 if p is None else p for p in period]
         n = self.n = _joint_count(sized)
-        self._period = _periods(period, n)
-        self._inv_period = np.divide(1.0, self._period, out=np.zeros(n), where=self._period > 0)
-        self._wraps = bool(self._period.any())
+        self._wrap = _periods(period, n)
+        self._wraps = self._wrap.any
 
         # State: u = [y - x_prev, yd, dx, v, dx / T] (rows over joints), the inputs of the step
         # map, with x_prev kept apart (in y's unwrapped frame). Keeping y relative to x_prev
@@ -206,7 +199,7 @@ class SecondOrderFollower:
     @property
     def period(self) -> Array:
         """Per-joint wrap period, nan for joints that do not wrap."""
-        return np.where(self._period > 0, self._period, np.nan)
+        return np.where(self._wrap.wraps, self._wrap.period, np.nan)
 
     def set_params(self, f: ArrayLike | None = None, zeta: ArrayLike | None = None, r: ArrayLike | None = None) -> None:
         """Retune live; y and yd are untouched, so the motion stays continuous."""
@@ -277,21 +270,10 @@ class SecondOrderFollower:
             self._v.fill(0.0)
             raise
 
-    def _wrap_delta(self, delta: Array, work: Array) -> None:
-        """delta -= period * round(delta / period), into [-period/2, period/2); 0 for no wrap."""
-        np.multiply(delta, self._inv_period, out=work)
-        work += 0.5
-        np.floor(work, out=work)
-        work *= self._period
-        delta -= work
-
     def _recentre(self, work: Array) -> None:
         """Shift wrapping joints' frame by whole periods so y stays in [0, period)."""
         np.add(self._xp, self._ey, out=work)
-        work *= self._inv_period
-        np.floor(work, out=work)
-        work *= self._period
-        self._xp -= work
+        self._xp -= self._wrap.whole_turns(work, work)
 
     def reset(self, x: ArrayLike, y: ArrayLike | None = None, yd: ArrayLike = 0.0) -> None:
         """Teleport: target x, output y (default x), velocity yd. The next update sees no kick."""
@@ -303,7 +285,7 @@ class SecondOrderFollower:
         ey = w[3]
         np.subtract(y_a, x_a, out=ey)
         if self._wraps:
-            self._wrap_delta(ey, self._wrap_work)
+            self._wrap.shortest(ey)
         np.subtract(y_a, ey, out=self._xp)
         np.copyto(self._ey, ey)
         if self._wraps:
@@ -334,7 +316,7 @@ class SecondOrderFollower:
         if not math.isfinite(self._dxv.sum()):
             self._validate(x, xd)  # raises for a bad input; finite inputs that overflow the sum pass
         if self._wraps:
-            self._wrap_delta(self._dx, self._wrap_work)
+            self._wrap.shortest(self._dx)
         np.multiply(self._dx, 1.0 / T, out=self._q)
         if xd is None:
             if T != self._kd_T:

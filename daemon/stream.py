@@ -49,6 +49,8 @@ from typing import Final, Literal, TypeAlias
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .wrap import PeriodError, Periods
+
 Mode: TypeAlias = Literal["extrapolate", "interpolate", "naive"]
 JointSelector: TypeAlias = "None | int | slice | Sequence[int] | NDArray[np.integer] | NDArray[np.bool_]"
 FloatArray: TypeAlias = NDArray[np.float64]
@@ -129,11 +131,11 @@ class TargetShaper:
         self.step_from_rest: Final = bool(step_from_rest)
         self.rest_tolerance: Final = float(rest_tolerance)
         self._all = np.arange(self.n)
-        self._wrap = self._per_joint("wrap", np.nan if wrap is None else wrap, allow_nan=True)
-        bad = np.flatnonzero(~np.isnan(self._wrap) & ~(self._wrap > 0.0))
-        if bad.size:
-            raise ValueError(f"wrap[{bad[0]}]: expected a period > 0, got {self._wrap[bad[0]]!r}")
-        self._wraps = bool(np.any(~np.isnan(self._wrap)))
+        try:
+            self._wrap = Periods.of(self._per_joint("wrap", np.nan if wrap is None else wrap, allow_nan=True), self.n)
+        except PeriodError as exc:
+            raise ValueError(f"wrap[{exc.joint}]: expected a period > 0, got {exc.value!r}") from None
+        self._wraps = self._wrap.any
         n_ = self.n
         # Newest-first history of the current run (since the last step): values, sender
         # velocities (NaN = not sent), and how many samples the run holds (0 = none ever).
@@ -651,11 +653,7 @@ class TargetShaper:
     def _diff(self, a: FloatArray, b: FloatArray, idx: slice | NDArray[np.intp]) -> FloatArray:
         """a - b, the shortest way round for wrapping joints."""
         d = a - b
-        if self._wraps:
-            w = self._wrap[idx]
-            wrapped = ~np.isnan(w)
-            d = np.where(wrapped, np.mod(d + 0.5 * w, np.where(wrapped, w, 1.0)) - 0.5 * w, d)
-        return d
+        return self._wrap.shortest_of(d, idx) if self._wraps else d
 
     def _select(self, joints: JointSelector) -> NDArray[np.intp]:
         if joints is None:

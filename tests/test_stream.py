@@ -293,6 +293,19 @@ def test_wrapping_joint_estimates_the_short_way_round() -> None:
     assert xd[0] == pytest.approx(10.0 / P, rel=1e-6)
 
 
+@pytest.mark.parametrize("mode", TargetShaper.MODES)
+def test_wrapping_joint_away_from_its_seam_is_shaped_exactly_like_a_bounded_one(mode: str) -> None:
+    """The short way round adds no rounding: a joint that wraps and one that does not, fed
+    the same samples far from the seam, get the same targets and velocities bit for bit."""
+    shaper = TargetShaper(2, mode, wrap=[360.0, None], t0=0.0)  # type: ignore[arg-type]
+    for k in range(40):
+        angle = 30.0 * math.sin(0.3 * k) + 0.1
+        shaper.on_sample(None, [angle, angle], k * P)
+        for j in range(1, 4):
+            x, xd = shaper.at(k * P + j * LOOP_T)
+            assert x[0] == x[1] and xd[0] == xd[1], (k, j)
+
+
 def test_interpolate_is_continuous() -> None:
     shaper = TargetShaper(1, "interpolate", t0=0.0)
     xs, xds = [], []
