@@ -30,11 +30,12 @@ from .clock import Clock, RealClock
 from .control import ControlError, ControlServer
 from .forkserver import ForkServer
 from .inputs.manager import InputManager
-from .loop import ControlLoop, inputs_in_loop, uses_process
+from .loop import ControlLoop, inputs_in_loop
 from .presets import Params, TuningError, checked, number
 from .service import ServiceLayer
 from .targets import TargetInbox, TargetSchema
 from .tuning_service import TuningService
+from .worker_factory import uses_process
 
 log = logging.getLogger(__name__)
 

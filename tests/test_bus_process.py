@@ -31,7 +31,7 @@ from servoflow.daemon.bus_worker import BusWorker
 from servoflow.daemon.cli import main as cli_main
 from servoflow.daemon.control import request
 from servoflow.daemon.demo_cmd import demo_config_path
-from servoflow.daemon.loop import uses_process
+from servoflow.daemon.worker_factory import uses_process
 from servoflow.daemon.runtime import Daemon
 from servoflow.drivers.emulator import EmulatedRobot
 from servoflow.drivers.errors import BusTimeout, ServoHardwareError

@@ -62,15 +62,15 @@ def test_start_outside_the_limits_closes_in_at_the_default_approach_speed() -> N
     # taking about 1 s for 20 degrees (not one write), and then it holds there
     reached = int(np.argmax(np.abs(np.array(path0) - 20.0) < 1e-9))
     assert reached * PERIOD == pytest.approx(20.0 / DEFAULT_APPROACH_DEG_S, abs=3 * PERIOD)
-    assert rig.loop.lo[0] == 20.0 and rig.loop.hi[1] == -30.0
-    assert not rig.loop.ramps.active
+    assert rig.loop.limits.lo[0] == 20.0 and rig.loop.limits.hi[1] == -30.0
+    assert not rig.loop.limits.ramps.active
 
 
 def test_approach_speed_is_configurable_and_never_above_max_velocity() -> None:
     rig = make_rig((joint("a0", 1, min=20.0, max=90.0, approach_velocity=50.0),
                     joint("a1", 2, min=20.0, max=90.0, max_velocity=8.0)),
                    positions={"a": {1: 2048, 2: 2048}})
-    assert rig.loop.approach.tolist() == [50.0, 8.0]
+    assert rig.loop.limits.approach.tolist() == [50.0, 8.0]
     paths = np.array([commanded_run(rig, 3.0, k=0)])
     assert_approach(paths[0], 0.0, 20.0, 50.0, PERIOD)
     assert abs(np.diff(paths[0])).max() == pytest.approx(50.0 * PERIOD)
@@ -95,7 +95,7 @@ def test_a_target_inside_is_followed_from_where_the_joint_is() -> None:
     # the follower takes it from 0 (no jump to 20 first), never back below where it was
     assert abs(path[0]) < 0.1 and (np.diff(path) >= -1e-9).all()
     assert path[-1] == pytest.approx(60.0, abs=0.1)
-    assert rig.loop.lo[0] == 20.0 and not rig.loop.ramps.active
+    assert rig.loop.limits.lo[0] == 20.0 and not rig.loop.limits.ramps.active
 
 
 def late_jobs(rig: Rig, bus: str, ticks: int) -> Callable[[], None]:
@@ -212,7 +212,7 @@ def test_braking_into_a_limit_under_tick_jitter() -> None:
     the cap, which covers a tick up to 22 % shorter than its predecessor; beyond that the
     excess is exactly that ratio, and no more (no wind-up, no clamp stop at the limit)."""
     from servoflow.daemon.clock import Jitter
-    from servoflow.daemon.loop import BRAKE_SHARE
+    from servoflow.daemon.limits import BRAKE_SHARE
 
     shortest = 1.0
     for seed in range(3):
@@ -233,7 +233,7 @@ def test_without_caps_the_limit_is_still_the_clamp() -> None:
     times, path = stream_into_limit(rig, 89.0, 150.0)
     v = np.diff(path) / np.diff(times)
     assert path.max() == 90.0 and np.abs(v).max() > 300.0    # uncapped, as before
-    assert rig.loop.clamp_hits[0] > 0
+    assert rig.loop.limits.clamp_hits[0] > 0
 
 
 # -- the config key ------------------------------------------------------------------------------
@@ -259,8 +259,8 @@ def test_approach_velocity_is_validated_and_applies_live(tmp_path: Path) -> None
     from test_reload import reload
 
     rig = rig_for(cfg)
-    assert rig.loop.approach.tolist() == [5.0, DEFAULT_APPROACH_DEG_S]
+    assert rig.loop.limits.approach.tolist() == [5.0, DEFAULT_APPROACH_DEG_S]
     outcome = reload(rig, Reloader(path, lambda: rig.loop))
-    assert outcome.ok and rig.loop.approach.tolist() == [7.5, DEFAULT_APPROACH_DEG_S]
+    assert outcome.ok and rig.loop.limits.approach.tolist() == [7.5, DEFAULT_APPROACH_DEG_S]
     rig.loop.set_caps(0, 3.0, None)               # a lower max_velocity caps it
-    assert rig.loop.approach[0] == 3.0
+    assert rig.loop.limits.approach[0] == 3.0

@@ -196,7 +196,7 @@ def test_clamp_never_beyond_limit_and_no_windup() -> None:
     hi_tick = rig.units["a0"].to_ticks(30.0)
     rig.send({"a0": 29.0})                # a ringing follower overshoots 30 by far
     rig.run(1.0)
-    assert rig.loop.clamp_hits[0] > 0
+    assert rig.loop.limits.clamp_hits[0] > 0
     assert max(g[1] for g in rig.goals()) <= hi_tick
     # at the limit the follower state sits on the limit, not beyond it
     assert rig.loop.follower.y[0] <= 30.0 + 1e-9
@@ -233,12 +233,12 @@ def test_velocity_cap_with_consistent_follower_state() -> None:
         speed = abs(rig.loop.commanded[0] - prev) / T
         worst = max(worst, speed)
         prev = rig.loop.commanded[0]
-        if rig.loop.cap_hits[0] and abs(speed - 60.0) < 1e-6:
+        if rig.loop.limits.cap_hits[0] and abs(speed - 60.0) < 1e-6:
             # the follower continues from what was commanded: no wind-up
             assert rig.loop.follower.y[0] == pytest.approx(rig.loop.commanded[0])
             assert rig.loop.follower.yd[0] == pytest.approx(rig.loop.commanded_velocity[0])
     assert worst <= 60.0 + 1e-6
-    assert rig.loop.cap_hits[0] > 100
+    assert rig.loop.limits.cap_hits[0] > 100
     assert rig.loop.commanded[0] == pytest.approx(40.0, abs=0.5)
     # critically damped, capped and not wound up: it does not overshoot and snap back
     assert max(rig.angle("a0", g[1]) for g in rig.goals()) <= 40.0 + 0.2
@@ -366,6 +366,25 @@ def test_wrapping_joint_takes_the_short_way() -> None:
     # through +-180, never through 0
     assert np.abs(seen_a).min() > 160.0
     assert seen_a[-1] == pytest.approx(-170.0, abs=0.2)
+
+
+def test_wrapping_joint_away_from_its_seam_moves_exactly_like_a_bounded_one() -> None:
+    """Taking the short way round costs no rounding: a continuous joint and a bounded twin
+    fed the same targets (never near the seam, and above 0, where the follower's frame for
+    the continuous joint, [0, 360), holds the same numbers as the loop's, [-180, 180)) get
+    the same commands and velocities, bit for bit, with and without caps."""
+    for caps in ({}, {"max_velocity": 40.0, "max_acceleration": 300.0}):
+        twins = (joint("turn", 1, min=-180.0, max=180.0, period=360.0, **caps),
+                 joint("bounded", 2, min=-180.0, max=180.0, **caps))
+        rig = make_rig(twins, positions={"a": {1: 2100, 2: 2100}})
+        rig.loop.start()
+        for k in range(600):
+            if k % 5 == 0:
+                angle = 60.0 + 50.0 * math.sin(0.013 * k)
+                rig.send({"turn": angle, "bounded": angle})
+            rig.loop.tick()
+            assert rig.loop.commanded[0] == rig.loop.commanded[1]
+            assert rig.loop.commanded_velocity[0] == rig.loop.commanded_velocity[1], k
 
 
 # -- faults and status ---------------------------------------------------------------------------
@@ -567,7 +586,7 @@ def test_set_limits_and_caps_live() -> None:
     rig.run(2.0)
     assert rig.loop.commanded[0] == pytest.approx(30.0, abs=0.05)
     rig.loop.set_caps(0, None, None)
-    assert not rig.loop.has_caps
+    assert not rig.loop.limits.has_caps
     with pytest.raises(ValueError, match="min < max"):
         rig.loop.set_limits(0, 10.0, 10.0)
 

@@ -80,7 +80,7 @@ def test_limit_inside_the_position_closes_in_gradually(robot) -> None:
     ticks = rig.goal_ticks("shoulder")[n - 1:]
     per_tick = DEFAULT_APPROACH_DEG_S / 250 * rig.loop.units_of("shoulder").ticks_per_unit
     assert max_goal_step(ticks) <= per_tick + 2          # carried along, no snap
-    assert rig.loop.commanded[0] <= 30.0 + 1e-9 and rig.loop.hi[0] == 30.0
+    assert rig.loop.commanded[0] <= 30.0 + 1e-9 and rig.loop.limits.hi[0] == 30.0
     rig.send({"shoulder": 80.0})                          # the new limit holds
     rig.run(1.0)
     assert rig.loop.commanded[0] <= 30.0 + 1e-9
@@ -98,7 +98,7 @@ def test_restart_only_changes_are_named_not_applied(robot) -> None:
     assert "need a restart" in outcome.summary and "bus 'a'.port" in outcome.summary
     assert rig.loop.config.bus("a").port == "/dev/ttyUSB0"      # not half-applied
     assert rig.loop.config.daemon.rate_hz == 250
-    assert rig.loop.hi[0] == 80.0
+    assert rig.loop.limits.hi[0] == 80.0
     assert any("port" in c for c in reloader.pending_restart)
 
 
@@ -109,7 +109,7 @@ def test_invalid_file_keeps_the_running_config(robot, caplog: pytest.LogCaptureF
     outcome = reload(rig, reloader)
     assert not outcome.ok
     assert "joint[0].max" in (outcome.error or "") or "max" in (outcome.error or "")
-    assert rig.loop.config is before and rig.loop.hi[0] == 90.0
+    assert rig.loop.config is before and rig.loop.limits.hi[0] == 90.0
     assert "running config stays" in caplog.text
     path.write_text("this is [not toml")
     outcome = reload(rig, reloader)

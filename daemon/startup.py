@@ -1,0 +1,133 @@
+"""Start-up of the control loop's servos: what they are, where they are, and torque on.
+
+Before the first tick the loop must know every servo's model (from the config, or asked
+with a ping) and present position (read, with retries: it refuses to start without it), and
+each servo must hold that position with torque on and no motion profile of its own (the
+loop shapes the motion). The goal is written before torque is switched on: a servo still
+holding an old goal would jump to it.
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, MutableMapping
+from typing import Any
+
+import numpy as np
+
+from servoflow.config.schema import JointConfig, RobotConfig
+from servoflow.drivers.errors import BusError, UnknownRegister
+
+from .bus_plan import BusPlan
+
+log = logging.getLogger(__name__)
+
+START_READ_ATTEMPTS = 5
+# Registers that give a servo its own motion profile, zeroed at start (0 = unlimited) unless
+# the config keeps them: Dynamixel 2.0 profile velocity/acceleration, Dynamixel 1.0 moving
+# speed, Feetech goal speed and acceleration.
+PROFILE_REGISTERS: tuple[str, ...] = (
+    "profile_velocity", "profile_acceleration", "moving_speed", "goal_speed", "acceleration",
+)
+
+
+class StartupError(RuntimeError):
+    """The loop cannot start safely (a servo does not answer, an unknown model...)."""
+
+
+def bus_family(config: RobotConfig, bus: str) -> str:
+    return config.bus(bus).protocol
+
+
+def joint_units(config: RobotConfig, joint: JointConfig, bus: Any, known: MutableMapping[str, Any]) -> Any:
+    """The joint's ``JointUnits``: from ``known`` (units handed in, or found before), else
+    built from its configured model or the model its servo reports, and added to ``known``."""
+    if joint.name in known:
+        return known[joint.name]
+    from servoflow.drivers.tables import get_model
+    from servoflow.drivers.units import JointUnits
+
+    if joint.model is not None:
+        model = get_model(joint.model, bus_family(config, joint.bus))
+    else:
+        info = bus.ping(joint.id)
+        if info.model is None:
+            raise StartupError(
+                f"joint {joint.name!r}: servo {joint.id} on bus {joint.bus!r} reports model "
+                f"number {info.model_number}, which servoflow has no table for; set model = "
+                "\"...\" in the config")
+        model = info.model
+        log.info("joint %s: detected %s on bus %s id %d", joint.name, model.name, joint.bus, joint.id)
+    set_model = getattr(bus, "set_model", None)
+    if set_model is not None:
+        set_model(joint.id, model)
+    units = JointUnits(model, joint.offset, joint.invert, units=config.daemon.units)
+    known[joint.name] = units
+    return units
+
+
+def read_start_positions(config: RobotConfig, plan: BusPlan, bus: Any) -> Mapping[int, int]:
+    """Present position (ticks) of every servo of ``plan``; a servo that does not answer in
+    :data:`START_READ_ATTEMPTS` reads is a :class:`StartupError`."""
+    got: dict[int, int] = {}
+    missing: set[int] = set(plan.ids)
+    last_error: Exception | None = None
+    for _ in range(START_READ_ATTEMPTS):
+        try:
+            result = bus.read_positions(sorted(missing))
+        except BusError as exc:
+            last_error = exc
+            continue
+        got.update(result.positions)
+        missing = set(result.missing)
+        if not missing:
+            return got
+    names = [config.joints[k].name for k, sid in zip(plan.joints, plan.ids) if sid in missing]
+    why = f": {last_error}" if last_error is not None else ""
+    raise StartupError(
+        f"bus {plan.name!r}: no present position from servo(s) "
+        f"{', '.join(map(str, sorted(missing)))} (joints {', '.join(names)}) after "
+        f"{START_READ_ATTEMPTS} attempts{why}; refusing to start without knowing where they are")
+
+
+def present_angles(config: RobotConfig, plans: list[BusPlan], buses: Mapping[str, Any],
+                   units: MutableMapping[str, Any]) -> np.ndarray:
+    """Every joint's present angle, read from its servo (resolving its units on the way)."""
+    present = np.zeros(len(config.joints))
+    for plan in plans:
+        bus = buses[plan.name]
+        for k in plan.joints:
+            joint_units(config, config.joints[k], bus, units)
+        positions = read_start_positions(config, plan, bus)
+        for k, servo_id in zip(plan.joints, plan.ids):
+            present[k] = units[config.joints[k].name].from_ticks(positions[servo_id])
+    return present
+
+
+def clear_profiles(config: RobotConfig, plan: BusPlan, bus: Any, units: Mapping[str, Any]) -> None:
+    """Zero the motion-profile registers (:data:`PROFILE_REGISTERS`) each servo has."""
+    for k, servo_id in zip(plan.joints, plan.ids):
+        name = config.joints[k].name
+        model = units[name].model
+        for reg in PROFILE_REGISTERS:
+            if reg not in model.registers or not model.registers[reg].writable:
+                continue
+            try:
+                bus.write_register(servo_id, reg, 0)
+            except UnknownRegister:
+                continue
+            except BusError as exc:
+                raise StartupError(
+                    f"joint {name!r}: could not clear {reg} on servo "
+                    f"{servo_id} (bus {plan.name!r}): {exc}") from exc
+
+
+def hold_with_torque(config: RobotConfig, plans: list[BusPlan], buses: Mapping[str, Any],
+                     units: Mapping[str, Any], goal_ticks: np.ndarray) -> None:
+    """Every servo to hold ``goal_ticks`` (its present position): profiles cleared unless
+    the config keeps them, the goal written, then torque on."""
+    for plan in plans:
+        bus = buses[plan.name]
+        if not config.daemon.servo_profile:
+            clear_profiles(config, plan, bus, units)
+        bus.write_positions({sid: int(goal_ticks[k]) for k, sid in zip(plan.joints, plan.ids)})
+        bus.set_torque(plan.ids, True)
