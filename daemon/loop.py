@@ -125,20 +125,23 @@ class ControlLoop:
         # Called with the tick time after every tick, on the loop thread (safety supervisor,
         # watchdog, live tuning): they may change loop state without locks.
         self.tick_observers: list[Callable[[float], None]] = []
-        self._observer_errors = 0
         # Socket inputs served here (InputManager.serve_pass), given this tick's budget in
         # seconds; None when a thread of their own serves them.
         self.input_pass: Callable[[float], int] | None = None
         self.input_budget = INPUT_PASS_SHARE * self.period
-        self.input_pass_errors = 0
         self._started = False
         self._stopping = False
+        self._init_counters()
+
+    def _init_counters(self) -> None:
         self.ticks = 0
-        self.rate = 0.0
+        self.rate = 0.0                    # ticks per second, over about the last second
         self._rate_t0 = 0.0
         self._rate_n = 0
-        self.messages = 0
-        self.stale = True
+        self.messages = 0                  # target messages taken from the inbox
+        self.stale = True                  # every joint's stream is stale
+        self.input_pass_errors = 0
+        self._observer_errors = 0
 
     def _init_target_state(self, n: int) -> None:
         """Which joints got a target this tick, which are stale, which the loop holds."""

@@ -112,17 +112,7 @@ class TargetShaper:
         rest_tolerance: float = 0.0,
         wrap: ArrayLike | None = None,
     ) -> None:
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
-            raise ValueError(f"n: expected a positive joint count, got {n!r}")
-        if mode not in self.MODES:
-            raise ValueError(f"mode: expected one of {', '.join(self.MODES)}, got {mode!r}")
-        for name, value, low in (("pause", pause, 1.0), ("horizon", horizon, 1.0)):
-            if not (math.isfinite(value) and value >= low):
-                raise ValueError(f"{name}: expected a number >= {low}, got {value!r}")
-        if not (math.isfinite(max_period) and max_period > 0.0):
-            raise ValueError(f"max_period: expected seconds > 0, got {max_period!r}")
-        if not (math.isfinite(rest_tolerance) and rest_tolerance >= 0.0):
-            raise ValueError(f"rest_tolerance: expected a number >= 0, got {rest_tolerance!r}")
+        self._check_settings(n, mode, pause, horizon, max_period, rest_tolerance)
         self.n: Final = int(n)
         self.mode: Final[str] = mode
         self.pause: Final = float(pause)
@@ -136,7 +126,37 @@ class TargetShaper:
         except PeriodError as exc:
             raise ValueError(f"wrap[{exc.joint}]: expected a period > 0, got {exc.value!r}") from None
         self._wraps = self._wrap.any
-        n_ = self.n
+        self._allocate(self.n)
+        self._cubic = mode == "interpolate"  # segments are cubics (else at most quadratics)
+        # Every joint in a regular run with a known period and faded filter gains: the
+        # common case, which on_sample checks and updates in far fewer numpy calls.
+        self._steady = False
+        self._fast = True   # tests switch the fast path off to compare it with the general one
+        # The steady path's bound on |interval / period - 1| and |arrival error| / period (as
+        # a multiple of _RESYNC, scaled onto the same bound): inside the general path's
+        # rate-change, pause and re-phase bounds by a relative 1e-9. 0 = no steady path (a
+        # pause bound below 1 + _RATE_CHANGE would need a bound of its own).
+        self._steady_interval = _RATE_CHANGE * (1.0 - 1e-9) if self.pause >= 1.0 + _RATE_CHANGE else 0.0
+        self._resync_scale = _RATE_CHANGE / _RESYNC
+        self.reset(x0, t0)
+
+    @classmethod
+    def _check_settings(cls, n: int, mode: str, pause: float, horizon: float, max_period: float,
+                        rest_tolerance: float) -> None:
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"n: expected a positive joint count, got {n!r}")
+        if mode not in cls.MODES:
+            raise ValueError(f"mode: expected one of {', '.join(cls.MODES)}, got {mode!r}")
+        for name, value, low in (("pause", pause, 1.0), ("horizon", horizon, 1.0)):
+            if not (math.isfinite(value) and value >= low):
+                raise ValueError(f"{name}: expected a number >= {low}, got {value!r}")
+        if not (math.isfinite(max_period) and max_period > 0.0):
+            raise ValueError(f"max_period: expected seconds > 0, got {max_period!r}")
+        if not (math.isfinite(rest_tolerance) and rest_tolerance >= 0.0):
+            raise ValueError(f"rest_tolerance: expected a number >= 0, got {rest_tolerance!r}")
+
+    def _allocate(self, n_: int) -> None:
+        """The per-joint state (its values come from :meth:`reset`)."""
         # Newest-first history of the current run (since the last step): values, sender
         # velocities (NaN = not sent), and how many samples the run holds (0 = none ever).
         self._hist = np.zeros((3, n_))
@@ -161,7 +181,6 @@ class TargetShaper:
         self._dur = np.zeros(n_)
         self._tail = np.zeros(n_)
         self._dc = np.zeros((3, n_))
-        self._cubic = mode == "interpolate"  # segments are cubics (else at most quadratics)
         self._kick = np.zeros(n_, dtype=bool)
         self._kick_pending = False
         self._x_tick = np.zeros(n_)
@@ -172,17 +191,6 @@ class TargetShaper:
         self._x = np.empty(n_)
         self._xd = np.empty(n_)
         self._mask = np.empty(n_, dtype=bool)
-        # Every joint in a regular run with a known period and faded filter gains: the
-        # common case, which on_sample checks and updates in far fewer numpy calls.
-        self._steady = False
-        self._fast = True   # tests switch the fast path off to compare it with the general one
-        # The steady path's bound on |interval / period - 1| and |arrival error| / period (as
-        # a multiple of _RESYNC, scaled onto the same bound): inside the general path's
-        # rate-change, pause and re-phase bounds by a relative 1e-9. 0 = no steady path (a
-        # pause bound below 1 + _RATE_CHANGE would need a bound of its own).
-        self._steady_interval = _RATE_CHANGE * (1.0 - 1e-9) if self.pause >= 1.0 + _RATE_CHANGE else 0.0
-        self._resync_scale = _RATE_CHANGE / _RESYNC
-        self.reset(x0, t0)
 
     # ----------------------------------------------------------------------------- public
     def reset(self, x: ArrayLike | None = None, t: float | None = None) -> None:
@@ -358,15 +366,9 @@ class TargetShaper:
         np.maximum(ratio, off * self._resync_scale, out=ratio)
         if not ratio.max() <= self._steady_interval:
             return False
+        if self.step_from_rest and self._starts_from_rest(slice(None), self._run, vals).any():
+            return False
         hist = self._hist
-        if self.step_from_rest:
-            tol = self.rest_tolerance
-            moves = np.abs(self._diff(vals, hist[0], self._all)) > tol
-            if moves.any():
-                moves &= np.abs(self._diff(hist[0], hist[1], self._all)) <= tol
-                moves &= np.abs(self._diff(hist[1], hist[2], self._all)) <= tol
-                if moves.any():
-                    return False
         gaps = self._gaps
         gaps[1:] = gaps[:-1]
         gaps[0] = gap
