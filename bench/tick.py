@@ -4,7 +4,8 @@
 jittered period, so the follower recomputes its coefficients every tick as on a robot. The
 bus workers' ``service`` (the sync write, serviced inside the tick when the loop is not
 threaded) is replaced by a no-op, so the figures are what the loop thread spends on
-targets, shaper, follower, limits, caps and the posting of goals. Scenarios:
+targets, shaper, follower, limits, caps and the posting of goals, as CPU time of the
+thread (on shared cores, time spent preempted by a neighbour is not the loop's). Scenarios:
 
 * ``hold``: no target ever arrives (a stale stream, holding the start pose);
 * ``stream``: a 100 Hz stream of sines on every joint, well inside the limits, no caps;
@@ -91,9 +92,9 @@ def run(scenario: str, rate: float, ticks: int) -> np.ndarray:
             if scenario != "hold" and now >= next_send:
                 inbox.put(TargetMessage(targets_at(scenario, names, now), {}, {}, now, "bench"))
                 next_send += 1.0 / SEND_HZ
-            t0 = time.perf_counter()
+            t0 = time.thread_time_ns()
             loop.tick()
-            times[i] = time.perf_counter() - t0
+            times[i] = (time.thread_time_ns() - t0) * 1e-9
     finally:
         gc.enable()
     loop.stop()
