@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         for scenario in SCENARIOS:
             t = run(scenario, args.rate, args.ticks) * 1e6
             figures[scenario].append((float(np.median(t)), float(np.percentile(t, 99))))
-    print(f"| scenario | tick median (µs) | tick p99 (µs) |\n|---|---:|---:|")
+    print("| scenario | tick median (µs) | tick p99 (µs) |\n|---|---:|---:|")
     for scenario, rows in figures.items():
         med = statistics.median(r[0] for r in rows)
         p99 = statistics.median(r[1] for r in rows)

@@ -20,7 +20,6 @@ loop thread, on arrays preallocated at construction.
 """
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Sequence
 
@@ -31,7 +30,6 @@ from servoflow.config.schema import JointConfig
 from .limit_ramps import LimitRamps, stopping_speed
 from .wrap import Periods
 
-log = logging.getLogger(__name__)
 
 # Share of a joint's acceleration cap that braking into its limits plans with. The rest
 # absorbs tick jitter: the cap is checked per tick, and a tick shorter than the one before

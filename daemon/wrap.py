@@ -21,7 +21,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
@@ -37,14 +37,20 @@ class PeriodError(ValueError):
         self.value = value
 
 
-def periods(values: ArrayLike | Sequence[float | None] | None, n: int) -> FloatArray:
+PeriodValues = float | Sequence[float | None] | FloatArray | None
+
+
+def periods(values: PeriodValues, n: int) -> FloatArray:
     """Per-joint periods in this module's encoding from ``None`` (no joint wraps), one value
     for all ``n`` joints or ``n`` values, each a period > 0 or None/NaN (does not wrap).
     Raises :class:`PeriodError` for the first joint whose value is neither."""
     if values is None:
         return np.zeros(n)
-    raw = values if np.ndim(values) == 0 else [math.nan if v is None else v for v in values]  # type: ignore[union-attr]
-    p = np.broadcast_to(np.asarray(raw, dtype=np.float64), (n,)).copy()
+    if isinstance(values, (int, float, np.number, np.ndarray)):
+        raw: FloatArray = np.asarray(values, dtype=np.float64)
+    else:
+        raw = np.array([math.nan if v is None else v for v in values], dtype=np.float64)
+    p = np.broadcast_to(raw, (n,)).copy()
     given = ~np.isnan(p)
     bad = np.flatnonzero(given & ~(np.isfinite(p) & (p > 0.0)))
     if bad.size:
@@ -69,7 +75,7 @@ class Periods:
         self._turns = np.zeros_like(self.period)
 
     @classmethod
-    def of(cls, values: ArrayLike | Sequence[float | None] | None, n: int) -> Periods:
+    def of(cls, values: PeriodValues, n: int) -> Periods:
         return cls(periods(values, n))
 
     def shortest(self, delta: FloatArray) -> FloatArray:
