@@ -47,7 +47,7 @@ from .startup import StartupError, hold_with_torque
 from .startup import present_angles as read_present_angles
 from .stream import TargetShaper
 from .targets import InboxSnapshot, TargetInbox
-from .worker_factory import Worker, WorkerSetup, start_workers
+from .worker_factory import Worker, WorkerSetup, WorkerStartError, start_workers
 from .wrap import Periods
 
 __all__ = ["INPUT_PASS_SHARE", "ControlLoop", "StartupError", "inputs_in_loop"]
@@ -189,8 +189,11 @@ class ControlLoop:
         hold_with_torque(self.config, self.plans, self.buses, self._units, self.ticks_out)
         setup = WorkerSetup(self.config, self.clock, self.period, self.threaded, self.bus_specs,
                             self.forkserver)
-        self.workers = start_workers(setup, self.plans, self.buses,
-                                     lambda k: str(self._units[self.names[k]].model.name), self.ticks_out)
+        try:
+            self.workers = start_workers(setup, self.plans, self.buses,
+                                         lambda k: str(self._units[self.names[k]].model.name), self.ticks_out)
+        except WorkerStartError as exc:
+            raise StartupError(str(exc)) from exc
         self._process_workers = tuple(w for w in self.workers.values() if isinstance(w, ProcessBusWorker))
         prepare = getattr(self.clock, "prepare_thread", None)
         if prepare is not None:

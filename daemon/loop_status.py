@@ -6,12 +6,49 @@ state, and copy arrays before looking at them.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from .loop import ControlLoop
+from servoflow.config.schema import RobotConfig
+
+from .bus_plan import BusPlan
+from .clock import Clock
+from .follower import SecondOrderFollower
+from .gcpolicy import GcPolicy
+from .limits import JointLimits
+from .scheduler import Scheduler
+
+
+class LoopState(Protocol):
+    """What the status reads of a control loop (``ControlLoop`` has all of it)."""
+
+    config: RobotConfig
+    clock: Clock
+    n: int
+    names: tuple[str, ...]
+    scheduler: Scheduler | None
+    follower: SecondOrderFollower
+    limits: JointLimits
+    gc: GcPolicy
+    target: np.ndarray
+    target_at: np.ndarray
+    received_first: np.ndarray
+    commanded: np.ndarray
+    active: np.ndarray
+    ticks: int
+    rate: float
+    stale: bool
+    messages: int
+
+    @property
+    def plans(self) -> Sequence[BusPlan]: ...
+
+    @property
+    def workers(self) -> Mapping[str, Any]: ...
+
+    def units_of(self, joint: str) -> Any: ...
 
 
 def _num(value: float) -> float | None:
@@ -19,7 +56,7 @@ def _num(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def present_angles(loop: ControlLoop) -> np.ndarray:
+def present_angles(loop: LoopState) -> np.ndarray:
     """Every joint's last reported position (config units), NaN where none is known yet."""
     out = np.full(loop.n, np.nan)
     for plan in loop.plans:
@@ -32,7 +69,7 @@ def present_angles(loop: ControlLoop) -> np.ndarray:
     return out
 
 
-def loop_status(loop: ControlLoop) -> dict[str, Any]:
+def loop_status(loop: LoopState) -> dict[str, Any]:
     """A JSON-ready snapshot of ``loop``: the loop's figures, every joint, every bus."""
     sched = loop.scheduler
     late = sched.lateness_stats.summary() if sched is not None else None
@@ -55,7 +92,7 @@ def loop_status(loop: ControlLoop) -> dict[str, Any]:
     }
 
 
-def joints_status(loop: ControlLoop) -> list[dict[str, Any]]:
+def joints_status(loop: LoopState) -> list[dict[str, Any]]:
     target = loop.target.copy()
     commanded = loop.commanded.copy()
     present = present_angles(loop)
@@ -93,7 +130,7 @@ def joints_status(loop: ControlLoop) -> list[dict[str, Any]]:
     return joints
 
 
-def buses_status(loop: ControlLoop) -> list[dict[str, Any]]:
+def buses_status(loop: LoopState) -> list[dict[str, Any]]:
     buses = []
     for plan in loop.plans:
         w = loop.workers.get(plan.name)

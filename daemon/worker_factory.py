@@ -23,9 +23,12 @@ from .bus_process import BusSpec, ProcessBusWorker
 from .bus_worker import BusWorker
 from .clock import Clock
 from .forkserver import ForkServer
-from .startup import StartupError
 
 Worker = BusWorker | ProcessBusWorker
+
+
+class WorkerStartError(RuntimeError):
+    """A bus worker process did not come up (its port would not open, it did not answer)."""
 
 
 def uses_process(bus: BusConfig, rate_hz: float) -> bool:
@@ -71,7 +74,8 @@ def start_workers(setup: WorkerSetup, plans: Sequence[BusPlan], buses: Mapping[s
     """A started worker per plan, each knowing its servos are at ``start_ticks`` (per joint,
     in the robot's order) and were last told to go there (``model_of``: see
     :func:`build_worker`). Worker processes are launched together (they import and open their ports at once)
-    and waited for; when one fails, every worker is stopped and :class:`StartupError` raised."""
+    and waited for; when one fails, every worker is stopped and :class:`WorkerStartError`
+    raised."""
     now = setup.clock.monotonic()
     workers: dict[str, Worker] = {}
     launched: list[ProcessBusWorker] = []
@@ -93,7 +97,7 @@ def start_workers(setup: WorkerSetup, plans: Sequence[BusPlan], buses: Mapping[s
             try:
                 proc.wait_ready()
             except BaseException as exc:
-                raise StartupError(f"bus worker process: {exc}") from exc
+                raise WorkerStartError(f"bus worker process: {exc}") from exc
     except BaseException:
         # nobody else holds these workers yet: stop them all, or their threads and
         # processes would outlive the failed start
