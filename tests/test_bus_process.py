@@ -31,7 +31,7 @@ from servoflow.daemon.workers.thread import BusWorker
 from servoflow.daemon.cli.main import main as cli_main
 from servoflow.daemon.service.control_socket import request
 from servoflow.daemon.cli.demo_cmd import demo_config_path
-from servoflow.daemon.loop.loop import uses_process
+from servoflow.daemon.workers.factory import uses_process
 from servoflow.daemon.service.runtime import Daemon
 from servoflow.drivers.sim.emulator import EmulatedRobot
 from servoflow.drivers.errors import BusTimeout, ServoHardwareError

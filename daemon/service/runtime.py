@@ -29,7 +29,8 @@ from ..workers.process import BusSpec, worker_fork_server
 from ..base.clock import Clock, RealClock
 from .control_socket import ControlError, ControlServer, Handler
 from ..inputs.manager import InputManager
-from ..loop.loop import ControlLoop, inputs_in_loop, uses_process
+from ..loop.loop import ControlLoop, inputs_in_loop
+from ..workers.factory import uses_process
 from .layer import ServiceLayer
 from ..loop.targets import TargetInbox, TargetSchema
 from .tuning import TuningService
