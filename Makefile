@@ -24,6 +24,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/follower.py
+	$(BIN)/python bench/tick.py
 	$(BIN)/python bench/bus.py
 	$(BIN)/python bench/scan.py
 	$(BIN)/python bench/loop.py
