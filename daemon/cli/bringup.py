@@ -43,7 +43,7 @@ from servoflow.drivers.scan import Found, bauds_for, scan_port
 
 from .progress_bar import ProgressBar
 
-from .errors import EXIT_USAGE, CliError
+from .errors import CliError, exit_code
 
 #: Return Delay Time register unit on every supported family (Dynamixel and Feetech): 2 us.
 RETURN_DELAY_UNIT_US = 2
@@ -51,9 +51,9 @@ RETURN_DELAY_UNIT_US = 2
 
 
 class BringupError(CliError):
-    """A bring-up problem the user can act on. The exit code says which kind (as `servoflow
-    scan`): EXIT_FAILED, the bus is not as needed (no servo, several servos, daemon running);
-    EXIT_USAGE, cannot even talk (port, usage)."""
+    """A bring-up problem the user can act on. The exit code says which kind: EXIT_FAILED, the
+    bus is not as needed (no servo, several servos, daemon running); EXIT_USAGE, a refused
+    argument. A port's failure takes the code :func:`exit_code` gives it."""
 
 
 # --- ports and scanning ----------------------------------------------------------------------
@@ -64,14 +64,14 @@ def port_problem(exc: PortError) -> BringupError:
     if isinstance(exc, PortPermissionDenied):
         return BringupError(
             f"cannot open {exc.port}: permission denied. Serial devices belong to the dialout "
-            "group: `sudo usermod -aG dialout $USER`, then log out and in again.", EXIT_USAGE)
+            "group: `sudo usermod -aG dialout $USER`, then log out and in again.", exit_code(exc))
     if isinstance(exc, PortNotFound):
-        return BringupError(f"cannot open {exc.port}: no such device. {exc.hint}.", EXIT_USAGE)
+        return BringupError(f"cannot open {exc.port}: no such device. {exc.hint}.", exit_code(exc))
     if isinstance(exc, PortInUse):     # the hint says what to do about its holder
         return BringupError(f"cannot open {exc.port}: {exc.reason}. {exc.hint[:1].upper()}{exc.hint[1:]}.",
-                            EXIT_USAGE)
+                            exit_code(exc))
     hint = f" ({exc.hint})" if exc.hint else ""
-    return BringupError(f"cannot open {exc.port}: {exc.reason}{hint}", EXIT_USAGE)
+    return BringupError(f"cannot open {exc.port}: {exc.reason}{hint}", exit_code(exc))
 
 
 def open_checked(protocol: str, port: str, baudrate: int, **options: Any) -> Bus:
@@ -99,7 +99,7 @@ def find_servos(port: str, protocols: Sequence[str], baud: str | int, stderr: Te
         raise port_problem(exc) from None
     except BusError as exc:
         bar.finish()
-        raise BringupError(f"{port}: {exc}", EXIT_USAGE) from None
+        raise BringupError(f"{port}: {exc}", exit_code(exc)) from None
 
 
 def nothing_found(port: str, protocols: Sequence[str], baud: str | int) -> BringupError:

@@ -49,6 +49,8 @@ from servoflow.drivers.errors import BusError, BusTimeout, CorruptReply, PortGon
 from servoflow.drivers.control_table import Model
 from servoflow.drivers.units import JointUnits
 
+from .common_args import add_config, add_socket
+
 #: Default distance kept from the ends of the range seen, in degrees.
 DEFAULT_MARGIN_DEG = 1.0
 #: A joint must have moved at least this far (degrees, after the margins) to be saved.
@@ -62,11 +64,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = subparsers.add_parser(
         "calibrate", help="find joint centres and ranges by hand and save them in the config",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", required=True, type=Path, help="robot config to calibrate and update")
+    add_config(p, "robot config to calibrate and update", required=True)
     p.add_argument("joints", nargs="*", metavar="JOINT", help="joints to calibrate (default: all)")
     p.add_argument("--park", action="store_true", help="record the current pose as the park pose instead")
-    p.add_argument("--socket", metavar="PATH",
-                   help="control socket of a daemon to look for (default: the config's daemon.control_socket)")
+    add_socket(p, "control socket of a daemon to look for (default: the config's daemon.control_socket)")
     p.add_argument("--margin", type=float, default=DEFAULT_MARGIN_DEG, metavar="DEG",
                    help=f"keep min/max this far inside the range seen (default {DEFAULT_MARGIN_DEG} deg)")
     p.set_defaults(func=run)

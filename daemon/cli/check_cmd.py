@@ -17,6 +17,7 @@ from typing import TextIO
 from servoflow.config.loader import ConfigError, load_config, remote_endpoints
 from servoflow.config.schema import RobotConfig
 
+from .common_args import add_config
 from .errors import EXIT_USAGE
 
 
@@ -25,7 +26,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = subparsers.add_parser(
         "check", help="validate a robot file without opening anything", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", "-c", required=True, metavar="CONFIG", help="robot TOML file")
+    add_config(p, required=True)
     p.set_defaults(func=run)
 
 

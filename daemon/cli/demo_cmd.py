@@ -28,6 +28,8 @@ from ..base.errors import StartError
 from .errors import fail
 from ..motion.orientation import euler_to_quat
 
+from .common_args import add_config
+
 log = logging.getLogger("servoflow.demo")
 
 STREAM_HZ = 30.0
@@ -42,8 +44,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description="Start emulated servos for the demo robot, the daemon driving them and a "
         "looping animation sent over UDP, and show the live status until Ctrl-C.",
     )
-    p.add_argument("--config", "-c", metavar="CONFIG",
-                   help="robot TOML file (default: the packaged config/examples/demo.toml)")
+    add_config(p, "robot TOML file (default: the packaged config/examples/demo.toml)")
     p.add_argument("--seconds", type=float, metavar="N", help="stop after N seconds")
     p.add_argument("--no-animation", action="store_true",
                    help="send no targets: drive the robot yourself over the UDP/TCP inputs")

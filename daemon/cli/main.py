@@ -11,9 +11,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import re
 import signal
 import sys
 from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
 
 from ..workers.forkserver import without_blas_threads
 
@@ -35,6 +38,39 @@ COMMANDS: tuple[str, ...] = (
 )
 
 
+# reStructuredText markup in the module docstrings some commands use as their description:
+# ``literal`` and :role:`~target`. On a terminal the text reads better without it.
+_RST_LITERAL = re.compile(r"``(.+?)``")
+_RST_ROLE = re.compile(r":[a-z]+:`~?([^`]+)`")
+
+
+def plain_text(text: str) -> str:
+    """``text`` with its reStructuredText literals and roles reduced to their words."""
+    return _RST_ROLE.sub(r"\1", _RST_LITERAL.sub(r"\1", text))
+
+
+def _plain_help(parser: argparse.ArgumentParser) -> None:
+    """Strip the markup from a parser's description and every option's help, recursively."""
+    if parser.description:
+        parser.description = plain_text(parser.description)
+    for action in parser._actions:
+        if isinstance(action.help, str):
+            action.help = plain_text(action.help)
+        if isinstance(action, argparse._SubParsersAction):
+            for choice in action._choices_actions:
+                if isinstance(choice.help, str):
+                    choice.help = plain_text(choice.help)
+            for child in action.choices.values():
+                _plain_help(child)
+
+
+def package_version() -> str:
+    try:
+        return version("servoflow")
+    except PackageNotFoundError:     # run from a source tree that was never installed
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="servoflow",
@@ -42,9 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
         "Dynamixel/Feetech serial-bus servos.",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("--version", action="version", version=f"servoflow {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(name).register(sub)
+    _plain_help(parser)
     return parser
 
 
@@ -52,6 +90,34 @@ _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The entry point: run the command in ``argv``; its exit code."""
+    try:
+        code = _run(argv)
+        # Flush here, not at interpreter exit, so a reader that went away is caught below.
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        # The reader of stdout closed it (`servoflow preview ... | head -1`): stop quietly.
+        # Point stdout at /dev/null so the interpreter's last flush has nowhere to fail.
+        _detach_stdout()
+        from .errors import EXIT_BROKEN_PIPE
+
+        return EXIT_BROKEN_PIPE
+
+
+def _detach_stdout() -> None:
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):   # not a real file (a test's capture)
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+    finally:
+        os.close(devnull)
+
+
+def _run(argv: Sequence[str] | None) -> int:
     # Importing the commands (numpy, the SDKs) takes most of a second; a stop signal in that
     # window would kill a command before it can clean up (e.g. `sim` removing its links).
     # Hold the signals back until the command either installs its own handlers (it sets

@@ -12,6 +12,8 @@ import argparse
 from ..service.reboot import LONGEST_REBOOT
 from .errors import fail
 
+from .common_args import config_and_socket
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
@@ -22,8 +24,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "present position. Other joints keep running.",
     )
     p.add_argument("joint", metavar="JOINT", help="joint name from the robot file")
-    p.add_argument("--config", "-c", metavar="CONFIG", help="robot TOML file (for the socket path)")
-    p.add_argument("--socket", metavar="PATH", help="control socket path (overrides the config's)")
+    config_and_socket(p)
     p.set_defaults(func=main)
 
 

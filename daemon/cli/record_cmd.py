@@ -20,6 +20,8 @@ from .control_client import CommandError, ControlClient
 from .errors import fail
 from .trace import CSV_HEADER, TraceCollector, read_csv, write_csv_rows
 
+from .common_args import config_and_socket
+
 POLL_INTERVAL = 0.2
 
 
@@ -34,8 +36,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r.add_argument("joints", nargs="*", metavar="JOINT", help="joints to record (default: all)")
     r.add_argument("--out", "-o", type=Path, required=True, metavar="FILE.csv", help="CSV file to write")
     r.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
-    r.add_argument("--config", "-c", metavar="CONFIG", help="robot TOML file (for the socket path)")
-    r.add_argument("--socket", metavar="PATH", help="control socket path (overrides the config's)")
+    config_and_socket(r)
     r.set_defaults(func=lambda a: _main("record", record, a))
 
     p = sub.add_parser(

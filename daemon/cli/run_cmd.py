@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from .common_args import add_config, add_socket
+
 log = logging.getLogger("servoflow.run")
 
 
@@ -14,8 +16,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description="Run the control loop for the robot in CONFIG until SIGINT/SIGTERM. "
         "Logs go to stderr; `servoflow status` shows the live state.",
     )
-    p.add_argument("--config", "-c", required=True, metavar="CONFIG", help="robot TOML file")
-    p.add_argument("--socket", metavar="PATH", help="control socket (default: the config's daemon.control_socket)")
+    add_config(p, required=True)
+    add_socket(p, "control socket (default: the config's daemon.control_socket)")
     p.add_argument("--seconds", type=float, metavar="N", help="stop after N seconds (tests, benchmarks)")
     p.set_defaults(func=main)
 

@@ -14,9 +14,11 @@ from collections.abc import Sequence
 from typing import TextIO
 
 from servoflow.drivers.control_table import FAMILIES
-from servoflow.drivers.errors import BusError, PortError, PortPermissionDenied
+from servoflow.drivers.errors import BusError, PortError
 from servoflow.drivers.scan import DEFAULT_BAUD, SCAN_ORDER, Found, bauds_for, scan_port
 
+from .bringup import port_problem
+from .errors import fail
 from .progress_bar import ProgressBar
 
 
@@ -67,18 +69,10 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
         options["margin_s"] = args.margin_ms / 1000.0
     try:
         found = scan_port(args.port, protocols, bauds, args.ids, progress, **options)
-    except PortPermissionDenied as exc:
-        progress.finish()
-        err.write(f"servoflow scan: cannot open {exc.port}: permission denied. {exc.hint}\n")
-        return 2
-    except PortError as exc:
-        progress.finish()
-        err.write(f"servoflow scan: cannot open {exc.port}: {exc.reason}" + (f". {exc.hint}" if exc.hint else "") + "\n")
-        return 2
     except BusError as exc:
         progress.finish()
-        err.write(f"servoflow scan: {exc}\n")
-        return 2
+        problem = port_problem(exc) if isinstance(exc, PortError) else exc
+        return fail("scan", problem, err)
     if not found:
         what = ", ".join(protocols)
         rates = "every supported baud" if args.baud == "all" else f"{args.baud} bps"

@@ -23,6 +23,8 @@ from types import FrameType
 from servoflow.drivers.sim.emulator import EmulatedBus, EmulatedRobot, LinkInUse, bus_summary
 from servoflow.drivers.control_table import FAMILIES, TableError
 
+from .common_args import add_config
+
 log = logging.getLogger(__name__)
 
 
@@ -54,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "SDKs and servoflow open like USB adapters. Runs until Ctrl-C / SIGTERM.",
     )
     src = p.add_argument_group("what to emulate (either a config or an ad-hoc bus)")
-    src.add_argument("--config", type=Path, metavar="TOML", help="robot TOML: emulate every bus at its port path")
+    add_config(src, "robot TOML: emulate every bus at its port path")
     src.add_argument("--link-dir", type=Path, metavar="DIR",
                      help="with --config: put each bus's link at DIR/<bus name> instead of its port")
     src.add_argument("--link", metavar="PATH", help="ad-hoc bus: path of the symlink to create (e.g. /tmp/ttyDXL)")

@@ -12,6 +12,8 @@ import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from .common_args import config_and_socket
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
@@ -19,8 +21,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="show the running daemon's joints, loop timing, buses and inputs",
         description="Ask the daemon of CONFIG over its control socket for its live state.",
     )
-    p.add_argument("--config", "-c", metavar="CONFIG", help="robot TOML file (for the socket path)")
-    p.add_argument("--socket", metavar="PATH", help="control socket path (overrides the config's)")
+    config_and_socket(p)
     p.add_argument("--json", action="store_true", help="print the raw status as JSON")
     p.set_defaults(func=main)
 

@@ -31,6 +31,8 @@ from .trace import Trace, TraceCollector, measure_step, step_window, tracking
 from ..service.tuning import STEP_PREROLL
 from .tuning import config_path_for, default_hold, save_params
 
+from .common_args import config_and_socket
+
 POLL_INTERVAL = 0.1
 
 
@@ -43,8 +45,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("name", nargs="?", metavar="JOINT", help="joint or group name")
     where = p.add_argument_group("finding the daemon")
-    where.add_argument("--config", "-c", metavar="CONFIG", help="robot TOML file (socket path; --save writes it)")
-    where.add_argument("--socket", metavar="PATH", help="control socket path (overrides the config's)")
+    config_and_socket(where, "robot TOML file (socket path; --save writes it)")
     values = p.add_argument_group("values")
     values.add_argument("--f", type=float, metavar="HZ", help="natural frequency in Hz (> 0)")
     values.add_argument("--zeta", type=float, metavar="Z", help="damping (>= 0; 1 = critical)")
