@@ -232,20 +232,22 @@ def names_the_daemon(err: str, d: RunningDaemon) -> bool:
 
 
 def test_bringup_commands_refuse_a_port_the_daemon_drives(daemon: RunningDaemon, tmp_path: Path) -> None:
+    # A port another program holds is exit 1 for every command, as for `run` below (the
+    # exit-code table in docs/reference/cli.md).
     assert daemon.torque() and all(daemon.torque())
     code, out, err = command("calibrate", "--config", str(daemon.path), events=Quit(), refresh_s=0.0)
-    assert code == 2, err
+    assert code == 1, err
     assert names_the_daemon(err, daemon)
     assert "stop the daemon" in err.lower() and "servoflow tune" in err and "servoflow reboot" in err
     assert "torque OFF" not in out
     code, out, err = command("setup", "--port", daemon.port("arm"), "--protocol", "dynamixel2", "--id", "9",
                              "--current-baud", "1000000", "--yes")
-    assert code == 2 and names_the_daemon(err, daemon) and "stop the daemon" in err.lower()
+    assert code == 1 and names_the_daemon(err, daemon) and "stop the daemon" in err.lower()
     code, out, err = command("scan", "--port", os.path.realpath(daemon.port("head")), "--protocol", "feetech-sts")
-    assert code == 2 and names_the_daemon(err, daemon) and out == ""
+    assert code == 1 and names_the_daemon(err, daemon) and out == ""
     code, out, err = command("init", "--port", daemon.port("arm"), "--protocol", "dynamixel2",
                              "--out", str(tmp_path / "new.toml"))
-    assert code == 2 and names_the_daemon(err, daemon) and not (tmp_path / "new.toml").exists()
+    assert code == 1 and names_the_daemon(err, daemon) and not (tmp_path / "new.toml").exists()
     assert all(daemon.torque()) and daemon.proc.poll() is None    # nothing touched
 
 
