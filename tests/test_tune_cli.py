@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -11,6 +13,7 @@ import pytest
 
 from servoflow.config.loader import load_config
 from servoflow.daemon.cli import main as cli
+from servoflow.daemon.cli.errors import EXIT_BROKEN_PIPE
 from servoflow.daemon.motion.params import PRESETS, Params, checked
 from servoflow.daemon.loop.targets import TargetMessage
 
@@ -130,6 +133,21 @@ def test_step_measures_the_follower_and_the_servo(robot: TuneRobot, capsys, tmp_
     lag_ms = float(lag_line.split()[2])
     assert 0.0 < lag_ms < 60.0  # the emulated servo moves at its model speed, read at 50 Hz
     assert "tracking error" in out and "RMS" in out
+
+
+def test_a_step_piped_into_a_closed_reader_ends_quietly(robot: TuneRobot) -> None:
+    # `servoflow tune ... --step 10 | head -1`: the reader is gone by the time the report is
+    # written (closed before the command starts, so the pipe's buffer size cannot matter).
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        done = subprocess.run([sys.executable, "-m", "servoflow.daemon.cli", "tune", "shoulder", "--step", "10",
+                               "--hold", "0.3", "--socket", robot.socket], stdout=write_end,
+                              stderr=subprocess.PIPE, text=True, timeout=60, check=False)
+    finally:
+        os.close(write_end)
+    assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr, done.stderr
+    assert done.returncode == EXIT_BROKEN_PIPE
 
 
 def test_step_in_the_terminal_and_refusals(robot: TuneRobot, capsys) -> None:
