@@ -23,12 +23,14 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from servoflow.drivers.errors import ServoflowError
+
 FloatArray = NDArray[np.float64]
 
 NO_WRAP = 0.0
 
 
-class PeriodError(ValueError):
+class PeriodError(ServoflowError, ValueError):
     """A wrap period that is neither absent nor a finite number > 0."""
 
     def __init__(self, joint: int, value: float) -> None:
