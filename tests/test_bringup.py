@@ -52,7 +52,7 @@ def host_writes(bus: EmulatedBus) -> list[tuple[int, str, int]]:
 
 @pytest.fixture
 def feetech() -> Iterator[EmulatedBus]:
-    with EmulatedBus("feetech-sts", [(1, "STS3215")], check_baud=True) as eb:
+    with EmulatedBus("feetech-sts", [(1, "STS3215")]) as eb:
         yield eb
 
 
@@ -71,7 +71,7 @@ def test_each_family_has_its_eeprom_rule() -> None:
 def test_dynamixel_torque_goes_off_for_the_write_and_comes_back_without_a_jump() -> None:
     # A still clock: with torque back on, the servo starts for its old goal, and how far it
     # gets before write_eeprom reads the present position would be up to the scheduler.
-    with EmulatedBus("dynamixel2", [(1, "XM430-W350")], check_baud=True, clock=lambda: 100.0) as eb:
+    with EmulatedBus("dynamixel2", [(1, "XM430-W350")], clock=lambda: 100.0) as eb:
         servo = eb.servo(1)
         servo.registers["torque_enable"] = 1
         with open_checked("dynamixel2", eb.port, 1_000_000) as bus:

@@ -35,7 +35,7 @@ def host_instructions(emu: EmulatedBus) -> int:
 
 
 def test_feetech_id_change_closes_the_lock_at_the_new_id_without_a_timeout() -> None:
-    with EmulatedBus("feetech-sts", [(1, "STS3215")], check_baud=True) as emu:
+    with EmulatedBus("feetech-sts", [(1, "STS3215")]) as emu:
         with open_bus("feetech-sts", emu.port, margin_s=MARGIN_S, models={1: "STS3215"}) as bus:
             bus.write_register(1, "id", 9)
             stats = bus.stats
@@ -46,7 +46,7 @@ def test_feetech_id_change_closes_the_lock_at_the_new_id_without_a_timeout() -> 
 
 
 def test_feetech_baud_change_moves_the_bus_and_closes_the_lock_at_the_new_rate() -> None:
-    with EmulatedBus("feetech-sts", [(1, "STS3215")], check_baud=True) as emu:
+    with EmulatedBus("feetech-sts", [(1, "STS3215")]) as emu:
         with open_bus("feetech-sts", emu.port, margin_s=MARGIN_S, models={1: "STS3215"}) as bus:
             bus.write_register(1, "baud_rate", 4)  # code 4 = 115200
             assert bus.baudrate == 115_200
@@ -57,7 +57,7 @@ def test_feetech_baud_change_moves_the_bus_and_closes_the_lock_at_the_new_rate()
 
 
 def test_one_session_for_several_changes_opens_and_closes_the_lock_once() -> None:
-    with EmulatedBus("feetech-sts", [(1, "STS3215")], check_baud=True) as emu:
+    with EmulatedBus("feetech-sts", [(1, "STS3215")]) as emu:
         with open_bus("feetech-sts", emu.port, margin_s=MARGIN_S, models={1: "STS3215"}) as bus:
             with bus.eeprom_session(1) as session:
                 assert session.lock_opened and emu.servo(1).registers["lock"] == 0

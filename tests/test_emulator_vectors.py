@@ -102,6 +102,10 @@ def test_p2_reg_write_action_reset_reboot_and_restore(p2_bus: EmulatedBus, p2: W
     servo.registers["return_delay_time"] = 9
     assert p2.exchange(h("FF FF FD 00 01 04 00 06 01 A1 E6"), 11) == h(P2_OK_ID1)
     assert servo.registers["return_delay_time"] == 250 and servo.id == 1  # 0x01: all but ID
+    # The reset also put the baud back to the factory 57600: the servo is deaf at 1 Mbps now.
+    assert servo.baudrate == 57_600
+    assert p2.exchange(h("FF FF FD 00 01 03 00 01 19 4E"), 0) == b""
+    p2.ser.baudrate = 57_600
     servo.registers["torque_enable"] = 1
     assert p2.exchange(h("FF FF FD 00 01 03 00 08 2F 4E"), 11) == h(P2_OK_ID1)
     assert servo.registers["torque_enable"] == 0

@@ -24,8 +24,7 @@ def init(*argv: str) -> tuple[int, str, str]:
 
 def test_mixed_dynamixel_models_become_joints_with_their_own_limits(tmp_path: Path) -> None:
     out_file = tmp_path / "robot.toml"
-    with EmulatedBus("dynamixel2", [(1, "XL430-W250"), (4, "XM430-W350")], baudrate=57_600,
-                     check_baud=True) as eb:
+    with EmulatedBus("dynamixel2", [(1, "XL430-W250"), (4, "XM430-W350")], baudrate=57_600) as eb:
         eb.servo(4).registers["min_position_limit"] = 1024
         eb.servo(4).registers["max_position_limit"] = 3072
         code, out, err = init("--port", eb.port, "--protocol", "dynamixel2", "--baud", "57600",
@@ -49,7 +48,7 @@ def test_feetech_bus_in_radians(tmp_path: Path) -> None:
     # (Finding servos at an unknown rate, --baud all, is the same sweep `servoflow setup`
     # uses by default; tests/test_setup_cmd.py runs it.)
     out_file = tmp_path / "head.toml"
-    with EmulatedBus("feetech-sts", [(3, "STS3215")], baudrate=500_000, check_baud=True) as eb:
+    with EmulatedBus("feetech-sts", [(3, "STS3215")], baudrate=500_000) as eb:
         code, _out, err = init("--port", eb.port, "--protocol", "feetech-sts", "--baud", "500000",
                                "--out", str(out_file), "--units", "rad")
     assert code == 0, err
@@ -73,7 +72,7 @@ def test_refuses_to_overwrite_unless_forced(tmp_path: Path) -> None:
 
 
 def test_no_servo_at_that_baud_suggests_baud_all(tmp_path: Path) -> None:
-    with EmulatedBus("dynamixel2", [(1, "XL430-W250")], baudrate=57_600, check_baud=True) as eb:
+    with EmulatedBus("dynamixel2", [(1, "XL430-W250")], baudrate=57_600) as eb:
         code, _out, err = init("--port", eb.port, "--protocol", "dynamixel2", "--out", str(tmp_path / "r.toml"))
     assert code == 1
     assert "no servo answered" in err and "--baud all" in err

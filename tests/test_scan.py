@@ -88,7 +88,7 @@ def test_progress_bar_only_on_a_terminal() -> None:
 
 
 def test_baud_all_finds_the_servos_rate() -> None:
-    with EmulatedBus("dynamixel2", [(2, "XL430-W250")], baudrate=57_600, check_baud=True) as emu:
+    with EmulatedBus("dynamixel2", [(2, "XL430-W250")], baudrate=57_600) as emu:
         code, out, _ = run(["--port", emu.port, "--protocol", "dynamixel2", "--baud", "all", "--ids", "1-3", *SLOW_OK])
     assert code == 0
     rows = [line.split() for line in out.splitlines()[1:-1]]

@@ -23,7 +23,7 @@ def setup(*argv: str, stdin: io.StringIO | None = None) -> tuple[int, str, str]:
 
 
 def test_refuses_when_more_than_one_servo_answers() -> None:
-    with EmulatedBus("dynamixel2", [(1, "XL430-W250"), (2, "XM430-W350")], check_baud=True) as eb:
+    with EmulatedBus("dynamixel2", [(1, "XL430-W250"), (2, "XM430-W350")]) as eb:
         code, _out, err = setup("--port", eb.port, "--protocol", "dynamixel2", "--id", "5",
                                 "--current-baud", "1000000")
         assert code == 1
@@ -33,7 +33,7 @@ def test_refuses_when_more_than_one_servo_answers() -> None:
 
 
 def test_dynamixel_gets_a_new_id_and_baud_with_torque_off_first() -> None:
-    with EmulatedBus("dynamixel2", [(1, "XL430-W250")], baudrate=57_600, check_baud=True) as eb:
+    with EmulatedBus("dynamixel2", [(1, "XL430-W250")], baudrate=57_600) as eb:
         eb.servo(1).registers["torque_enable"] = 1
         code, out, err = setup("--port", eb.port, "--protocol", "dynamixel2", "--id", "7",
                                "--baud", "1000000", "--current-baud", "57600")
@@ -50,7 +50,7 @@ def test_dynamixel_gets_a_new_id_and_baud_with_torque_off_first() -> None:
 
 
 def test_feetech_id_and_baud_go_through_the_lock_register() -> None:
-    with EmulatedBus("feetech-sts", [(1, "STS3215")], check_baud=True) as eb:
+    with EmulatedBus("feetech-sts", [(1, "STS3215")]) as eb:
         code, out, err = setup("--port", eb.port, "--protocol", "feetech-sts", "--id", "12",
                                "--baud", "500000", "--current-baud", "1000000")
         assert code == 0, err
@@ -63,14 +63,14 @@ def test_feetech_id_and_baud_go_through_the_lock_register() -> None:
 
 
 def test_servo_is_found_at_whatever_baud_it_uses() -> None:
-    with EmulatedBus("feetech-sts", [(1, "STS3215")], baudrate=115_200, check_baud=True) as eb:
+    with EmulatedBus("feetech-sts", [(1, "STS3215")], baudrate=115_200) as eb:
         code, out, err = setup("--port", eb.port, "--protocol", "feetech-sts", "--id", "3")
         assert code == 0, err
         assert "at 115200 bps" in out and eb.ids == [3] and eb.servo(3).baudrate == 115_200
 
 
 def test_nothing_to_change_and_unsupported_baud() -> None:
-    with EmulatedBus("dynamixel2", [(2, "XL330-M288")], check_baud=True) as eb:
+    with EmulatedBus("dynamixel2", [(2, "XL330-M288")]) as eb:
         code, out, _err = setup("--port", eb.port, "--protocol", "dynamixel2", "--id", "2",
                                 "--baud", "1000000", "--current-baud", "1000000")
         assert code == 0 and "nothing to change" in out
@@ -81,8 +81,7 @@ def test_nothing_to_change_and_unsupported_baud() -> None:
 
 
 def test_return_delay_on_every_servo_after_saying_what_changes() -> None:
-    with EmulatedBus("dynamixel2", [(1, "XL430-W250"), (2, "XM430-W350"), (3, "XM430-W210")],
-                     check_baud=True) as eb:
+    with EmulatedBus("dynamixel2", [(1, "XL430-W250"), (2, "XM430-W350"), (3, "XM430-W210")]) as eb:
         eb.servo(2).registers["torque_enable"] = 1
         eb.servo(3).registers["return_delay_time"] = 0
         code, out, err = setup("--port", eb.port, "--protocol", "dynamixel2", "--return-delay", "0",

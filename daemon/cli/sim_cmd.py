@@ -59,13 +59,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                      help="with --config: put each bus's link at DIR/<bus name> instead of its port")
     src.add_argument("--link", metavar="PATH", help="ad-hoc bus: path of the symlink to create (e.g. /tmp/ttyDXL)")
     src.add_argument("--protocol", choices=FAMILIES, help="ad-hoc bus: protocol family")
-    src.add_argument("--baud", type=int, default=1_000_000, metavar="BPS", help="ad-hoc bus: servo baud rate (default 1000000)")
+    src.add_argument("--baud", type=int, default=1_000_000, metavar="BPS", help="ad-hoc bus: the servos' baud rate (default 1000000); "
+                     "like real servos they answer only a client at their own rate")
     src.add_argument("--servo", type=_servo_spec, action="append", default=[], metavar="ID:MODEL",
                      help="ad-hoc bus: a servo, e.g. 1:XL430-W250 (repeat for more)")
     behaviour = p.add_argument_group("behaviour and faults")
     behaviour.add_argument("--wire-timing", action="store_true",
-                           help="delay replies by their wire time at the baud plus return delay; "
-                           "a client at the wrong baud gets no replies")
+                           help="delay replies by their wire time at the baud plus return delay")
     behaviour.add_argument("--seed", type=int, default=0, metavar="N", help="seed of noise and fault draws (default 0)")
     behaviour.add_argument("--drop-rate", type=_rate, default=0.0, metavar="R", help="fraction of replies lost")
     behaviour.add_argument("--corrupt-rate", type=_rate, default=0.0, metavar="R", help="fraction of replies with a bad checksum")

@@ -6,6 +6,10 @@ is advanced to the current time, the family's firmware rules produce the status 
 the fault knobs decide which of them arrive (and how), and with ``wire_timing`` every reply
 is held back until it would have finished on a real wire: request bytes and reply bytes at
 10 bits per byte at the bus baud, plus each servo's Return Delay Time.
+
+Each servo hears only its own baud, as on a real bus: a packet reaches the servos whose Baud
+Rate register matches the speed the client set on its end of the pty, so a scan at another
+rate finds nothing and a servo whose baud was changed answers at the new rate only.
 """
 from __future__ import annotations
 
@@ -70,9 +74,11 @@ class EmulatedBus:
     """One bus of emulated servos behind a pty that clients open like a USB adapter.
 
     ``servos``: (id, model name or Model) pairs. ``baudrate``: the rate the servos are
-    configured for (their Baud Rate register). ``check_baud`` (default: ``wire_timing``):
-    servos ignore a host whose port speed differs from theirs, as garbled bytes would be
-    on a real bus. ``clock``: monotonic seconds for the motion model (inject a fake clock
+    configured for at start (their Baud Rate register; each servo then listens at whatever
+    its register says). ``any_baud``: every servo answers whatever speed the client set, an
+    escape hatch for benches that do not care about the rate; by default a servo ignores a
+    client whose port speed differs from its own, as garbled bytes would be ignored on a real
+    bus, with or without ``wire_timing``. ``clock``: monotonic seconds for the motion model (inject a fake clock
     for deterministic tests; wire timing always uses the real one).
     """
 
@@ -85,7 +91,7 @@ class EmulatedBus:
         link: str | os.PathLike[str] | None = None,
         wire_timing: bool = False,
         seed: int = 0,
-        check_baud: bool | None = None,
+        any_baud: bool = False,
         clock: Callable[[], float] | None = None,
         faults: FaultConfig | None = None,
         feetech_sync_read: bool | None = None,
@@ -96,7 +102,7 @@ class EmulatedBus:
         self.name = name or protocol
         self.baudrate = int(baudrate)
         self.wire_timing = wire_timing
-        self.check_baud = wire_timing if check_baud is None else check_baud
+        self.any_baud = any_baud
         self.seed = seed
         self.faults = faults if faults is not None else FaultConfig()
         self.faults.validate()
@@ -306,10 +312,10 @@ class EmulatedBus:
             now = self._clock()
             for s in self._servos:
                 s.advance(now)
-            if self.check_baud:
-                listening = [s for s in self._servos if s.baudrate == host_baud]
-            else:
+            if self.any_baud:
                 listening = list(self._servos)
+            else:
+                listening = [s for s in self._servos if (s.baudrate or self.baudrate) == host_baud]
             if isinstance(packet, CorruptPacket):
                 self.traffic.corrupt_instructions += 1
                 request_len = len(packet.raw)
