@@ -670,6 +670,9 @@ class _Child:
                 result = worker.take_trace()
             elif kind == "forget":
                 worker.forget_fault(int(args[0]))
+                # Queued ahead of the reply: once the daemon has the reply, the newest report
+                # it can take no longer carries the fault (an older one would fault the joint again).
+                self.report(worker, force=True)
                 result = None
             else:
                 raise ValueError(f"unknown request {kind!r}")

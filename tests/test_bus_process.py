@@ -37,6 +37,10 @@ from servoflow.drivers.emulator import EmulatedRobot
 from servoflow.drivers.errors import BusTimeout, ServoHardwareError
 from servoflow.drivers.units import JointUnits
 
+#: Reply margin of the daemon's buses here: the emulator answers from a thread of this
+#: process, which on a loaded machine can wait longer than the default 2 ms for the CPU and
+#: the interpreter lock; a late reply would read as a silent servo (as in the other emulator tests).
+MARGIN_S = 0.1
 
 def wait_for(pred: Callable[[], bool], timeout: float, what: str = "") -> None:
     deadline = time.monotonic() + timeout
@@ -54,7 +58,7 @@ class Rig:
                               inputs=(InputConfig(type="udp", bind="127.0.0.1:0", name="udp"),),
                               daemon=replace(base.daemon, control_socket=str(tmp / "ctl.sock")))
         self.emulator = EmulatedRobot(self.config).start()
-        self.daemon = Daemon(self.config)
+        self.daemon = Daemon(self.config, bus_options={"margin_s": MARGIN_S})
         self.thread = threading.Thread(target=self.daemon.run, kwargs={"seconds": 120.0}, daemon=True)
         self.thread.start()
         wait_for(lambda: self.daemon.state == "running", 30.0, "daemon running")
@@ -83,8 +87,10 @@ class Rig:
             s.sendto(json.dumps({"targets": targets}).encode(), addr)
 
     def state(self, joint: str) -> str:
-        status = request(self.config.daemon.control_socket, {"cmd": "status"})["status"]
-        return next(j["state"] for j in status["joints"] if j["name"] == joint)
+        return str(self.joint_status(joint)["state"])
+
+    def joint_status(self, joint: str) -> dict:
+        return next(j for j in self.status()["joints"] if j["name"] == joint)
 
     def status(self) -> dict:
         return request(self.config.daemon.control_socket, {"cmd": "status"})["status"]
@@ -221,7 +227,13 @@ def test_unplugged_bus_recovers_from_present(rig: Rig) -> None:
     writes = rig.worker("arm").counters.writes
     wait_for(lambda: rig.worker("arm").counters.writes > writes + 20, 5.0, "arm keeps writing")
     head.replug()
-    wait_for(lambda: worker.up and rig.state("neck_yaw") == "ok", 10.0, "head back")
+    # "ok" comes as the re-arm (goal := present, torque on) is sent; the loop commands the
+    # joint again, from its present position and with the targets that come from then on,
+    # once the re-arm is done: a target sent before would be dropped with the rest
+    def commanded_again() -> bool:
+        joint = rig.joint_status("neck_yaw")
+        return worker.up and joint["state"] == "ok" and joint["active"]
+    wait_for(commanded_again, 10.0, "head back")
     rig.send(neck_yaw=10.0)
     wait_for(lambda: abs(rig.goal_angle("neck_yaw") - 10.0) < 0.5, 8.0, "head tracks again")
 
@@ -264,8 +276,13 @@ def test_a_stuck_child_never_blocks_the_loop_and_the_daemon_ending_ends_it(tmp_p
                 assert isinstance(w.mailbox, GoalPoster) and w.mailbox.dropped > 0
             finally:
                 os.kill(w.pid, signal.SIGCONT)
-            # the daemon's end of the control channel closing (the daemon died) ends the child
+            wait_for(lambda: (w.poll(), w.counters.writes > 0)[1], 5.0, "the child writes again")
+            # The daemon's end of the control channel closing (the daemon died) ends the child.
+            # Shut down, as the daemon's exit does: a close() here would not reach the child
+            # while the receiver thread is blocked reading that end.
             assert w._ctl is not None
+            with socket.socket(fileno=os.dup(w._ctl.fileno())) as end:
+                end.shutdown(socket.SHUT_RDWR)
             w._ctl.close()
             w.proc.wait(5.0)  # type: ignore[union-attr]
             assert w.proc.returncode is not None  # type: ignore[union-attr]
@@ -309,3 +326,38 @@ def test_thread_and_process_workers_offer_the_same_surface() -> None:
         assert hasattr(BusWorker, name) or name in vars(BusWorker(  # instance attributes
             "x", object(), [1], feedback_hz=50.0)), name
         assert name in dir(w) or hasattr(type(w), name), name
+
+
+def test_a_fault_the_child_forgot_is_not_brought_back_by_an_older_report() -> None:
+    # Reports and replies travel on two sockets. A report the child queued before it forgot
+    # a fault (after a reboot) still carries the fault; were it the newest the daemon can
+    # take once the reply is in, the supervisor would fault the rebooted joint again.
+    from multiprocessing.connection import Connection
+    from servoflow.daemon.bus_process import BusSpec, ReportRecord, _Child, _ChildMailbox, _ReportingWorker
+    from servoflow.drivers.mock import MockBus
+    ctl_d, ctl_c = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+    goal_d, goal_c = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    rep_d, rep_c = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    rep_c.setblocking(False)
+    rep_d.setblocking(False)
+    daemon_ctl = Connection(ctl_d.detach())
+    child = _Child(Connection(ctl_c.detach()), goal_c, rep_c)
+    worker = _ReportingWorker(child, "arm", MockBus({1: "XL430-W250"}), [1], feedback_hz=50.0)
+    worker.mailbox = _ChildMailbox(child, goal_c, 1)  # type: ignore[assignment]
+    child.worker, child.record = worker, ReportRecord(1)
+    daemon = ProcessBusWorker("arm", BusSpec("dynamixel2", "unused", 1_000_000), [1], feedback_hz=50.0)
+    daemon._reports = rep_d
+    try:
+        worker.health[0].hardware_error = 0x20
+        child.report(worker, force=True)
+        child._request(1, "forget", (0,))
+        while (msg := daemon_ctl.recv())[0] != "reply":
+            daemon._apply(msg)
+        assert msg[1:3] == (1, True)
+        daemon.poll()
+        assert daemon.health[0].hardware_error == 0
+    finally:
+        daemon_ctl.close()
+        child.ctl.close()
+        for s in (goal_d, goal_c, rep_d, rep_c):
+            s.close()
