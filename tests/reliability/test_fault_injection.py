@@ -228,15 +228,20 @@ def test_feetech_fault_has_no_reboot_but_rearms_once_clear(rig: Rig, capsys: pyt
     rig.phase(1.0, ALL)
 
 
-def test_unplug_and_replug_every_few_seconds(rig: Rig) -> None:
+def unplug_and_replug_head(rig: Rig, away: float = 0.0) -> None:
     head = rig.emulator.buses["head"]
+    head.unplug()
+    rig.wait(lambda: rig.state("head1") == "offline", 3.0, "head offline")
+    if away:
+        rig.phase(away, ARM)                    # the arm bus is unaffected
+    head.replug()
+    rig.wait(lambda: rig.state("head1") == "ok" and rig.state("head2") == "ok", 8.0, "head back")
+
+
+def test_unplug_and_replug_every_few_seconds(rig: Rig) -> None:
     before = rig.supervisor.counters.recoveries
     for _ in range(3):
-        head.unplug()
-        rig.wait(lambda: rig.state("head1") == "offline", 3.0, "head offline")
-        rig.phase(0.7, ARM)                     # the arm bus is unaffected
-        head.replug()
-        rig.wait(lambda: rig.state("head1") == "ok" and rig.state("head2") == "ok", 8.0, "head back")
+        unplug_and_replug_head(rig, away=0.7)
         time.sleep(0.8)
     assert rig.supervisor.counters.recoveries >= before + 6
     rig.phase(1.0, ALL)
@@ -245,7 +250,13 @@ def test_unplug_and_replug_every_few_seconds(rig: Rig) -> None:
 def test_every_recovery_starts_from_the_present_position(rig: Rig) -> None:
     """Across the whole run: consecutive goals never step further than the follower moves,
     and the first goal after each restart is where the servo was."""
+    # Recoveries of its own, so the test does not depend on the ones before it having run
+    # (alone, -k, --lf: the module's rig is then fresh and has none)
+    unplug_and_replug_head(rig)
     assert rig.supervisor.recoveries, "no recoveries happened"
+    # a restarted joint is written again once its re-arm is done
+    rig.wait(lambda: all(rig.goals(r.joint, r.time) for r in rig.supervisor.recoveries), 5.0,
+             "goals after every restart")
     period = 1.0 / RATE
     for name in ALL:
         restarts = [r.time for r in rig.supervisor.recoveries if r.joint == name]
