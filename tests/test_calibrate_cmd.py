@@ -2,6 +2,7 @@
 between refreshes, key presses come from the script, the config is updated in place."""
 from __future__ import annotations
 
+import functools
 import io
 import socket
 from collections.abc import Callable, Iterator, Sequence
@@ -10,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from servoflow.config import load_config
-from servoflow.daemon import cli
+from servoflow.daemon import calibrate_cmd, cli
+from servoflow.daemon.bringup import open_checked
 from servoflow.daemon.calibrate_cmd import Session, Track
 from servoflow.drivers.emulator import EmulatedBus
 from servoflow.drivers.tables import get_model
@@ -121,8 +123,15 @@ park = 10.0
 DEG_PER_TICK = 360 / 4096
 
 
+#: Reply margin of the command's buses here: the emulator answers from a thread of this
+#: process, which on a loaded machine can wait longer than the default 2 ms for the CPU; a
+#: late reply would read as a silent servo (the command then refuses to start).
+MARGIN_S = 0.1
+
+
 @pytest.fixture
-def robot(tmp_path: Path) -> Iterator[tuple[Path, EmulatedBus, EmulatedBus]]:
+def robot(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[Path, EmulatedBus, EmulatedBus]]:
+    monkeypatch.setattr(calibrate_cmd, "open_checked", functools.partial(open_checked, margin_s=MARGIN_S))
     arm_link, head_link = tmp_path / "arm", tmp_path / "head"
     path = tmp_path / "robot.toml"
     path.write_text(CONFIG.format(sock=tmp_path / "control.sock", arm=arm_link, head=head_link))
