@@ -39,8 +39,9 @@ from servoflow.drivers.units import JointUnits
 
 #: Reply margin of the daemon's buses here: the emulator answers from a thread of this
 #: process, which on a loaded machine can wait longer than the default 2 ms for the CPU and
-#: the interpreter lock; a late reply would read as a silent servo (as in the other emulator tests).
-MARGIN_S = 0.1
+#: the interpreter lock (tens of milliseconds, more than 100 ms seen); a late reply would read
+#: as a silent servo (as in the other emulator tests).
+MARGIN_S = 0.25
 
 def wait_for(pred: Callable[[], bool], timeout: float, what: str = "") -> None:
     deadline = time.monotonic() + timeout
