@@ -8,6 +8,7 @@ the tick period is exact: the assertions can be per tick without timing slack.
 """
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,9 @@ from servoflow.drivers.bus import open_bus
 from servoflow.drivers.emulator import EmulatedRobot
 
 MODEL = "XL430-W250"
+#: Reply margin: the emulator answers from a thread of this process, which a loaded machine
+#: can keep from the CPU for tens of milliseconds; a late reply would read as a silent servo.
+MARGIN_S = 0.25
 APPROACH = 50.0           # deg/s
 MAX_VELOCITY = 60.0
 
@@ -41,7 +45,8 @@ class Rig:
         self.servo = self.emulator.buses["arm"].servo(1)
         self.received: list[int] = []
         self._record_goals()
-        self.bus = open_bus("dynamixel2", self.config.buses[0].port, 1_000_000, models={1: MODEL})
+        self.bus = open_bus("dynamixel2", self.config.buses[0].port, 1_000_000, models={1: MODEL},
+                            margin_s=MARGIN_S)
         self.inbox = TargetInbox(TargetSchema.from_config(self.config))
         self.loop = ControlLoop(self.config, {"arm": self.bus}, self.inbox, clock=self.clock, threaded=False)
 
@@ -68,8 +73,10 @@ class Rig:
 
     def settle(self) -> None:
         """Wait until the emulator has served every write sent so far (its reply to a read
-        comes after them)."""
-        self.bus.read_positions([1])
+        comes after them); a read that timed out says nothing, so until one is answered."""
+        deadline = time.monotonic() + 10.0
+        while 1 not in self.bus.read_positions([1]).positions:
+            assert time.monotonic() < deadline, "the emulator does not answer"
 
     def close(self) -> None:
         self.loop.stop()
