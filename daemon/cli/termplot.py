@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Final, Literal, TextIO, TypeAlias
 
@@ -231,15 +231,7 @@ def plot(
     if width < 20 or height < 3:
         raise ValueError(f"plot needs width >= 20 and height >= 3, got {width} x {height}")
     box = _BOX if unicode else _ASCII_BOX
-    if xlim is None:
-        xlim = _bounds(series, 0)
-    if ylim is None:
-        lo, hi = _bounds(series, 1)
-        pad = 0.05 * (hi - lo)
-        ylim = (lo - pad, hi + pad)
-    if not (xlim[1] > xlim[0] and ylim[1] > ylim[0]):
-        raise ValueError(f"empty plot range: x {xlim}, y {ylim}")
-
+    xlim, ylim = _limits(series, xlim, ylim)
     yticks = [v for v in nice_ticks(*ylim, target=max(2, height // 4)) if ylim[0] <= v <= ylim[1]]
     ylabels = [format_tick(v, yticks) for v in yticks]
     margin = max((len(s) for s in ylabels), default=1) + 1
@@ -262,20 +254,51 @@ def plot(
     for row in range(height):
         label = ytick_row.get(row, "")
         axis = box["ytick"] if label else box["v"]
-        cells = []
-        run_color: str | None = None
-        run = ""
-        for col in range(cols):
-            ch, c = canvas.cell(row, col)
-            c = c if ch != " " else None
-            if c != run_color and run:
-                cells.append(_paint_text(run, run_color, color))
-                run = ""
-            run_color = c
-            run += ch
-        cells.append(_paint_text(run, run_color, color))
-        lines.append(f"{label:>{margin - 1}} {axis}{''.join(cells)}".rstrip())
+        lines.append(f"{label:>{margin - 1}} {axis}{_row_text(canvas, row, cols, color)}".rstrip())
+    lines.extend(_x_axis(canvas, xlim, cols, margin, box))
+    if xlabel:
+        lines.append(xlabel.center(width).rstrip())
+    legend = _legend(series, margin, color, unicode)
+    if legend:
+        lines.append(legend)
+    return "\n".join(lines)
 
+
+def _limits(series: Sequence[Series], xlim: tuple[float, float] | None,
+            ylim: tuple[float, float] | None) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The plot's x and y ranges: as given, else the data's (y padded by 5 %)."""
+    if xlim is None:
+        xlim = _bounds(series, 0)
+    if ylim is None:
+        lo, hi = _bounds(series, 1)
+        pad = 0.05 * (hi - lo)
+        ylim = (lo - pad, hi + pad)
+    if not (xlim[1] > xlim[0] and ylim[1] > ylim[0]):
+        raise ValueError(f"empty plot range: x {xlim}, y {ylim}")
+    return xlim, ylim
+
+
+def _row_text(canvas: _Canvas, row: int, cols: int, color: bool) -> str:
+    """One character row of the canvas, coloured in runs of the same colour."""
+    cells = []
+    run_color: str | None = None
+    run = ""
+    for col in range(cols):
+        ch, c = canvas.cell(row, col)
+        c = c if ch != " " else None
+        if c != run_color and run:
+            cells.append(_paint_text(run, run_color, color))
+            run = ""
+        run_color = c
+        run += ch
+    cells.append(_paint_text(run, run_color, color))
+    return "".join(cells)
+
+
+def _x_axis(canvas: _Canvas, xlim: tuple[float, float], cols: int, margin: int,
+            box: Mapping[str, str]) -> list[str]:
+    """The x axis line with its ticks, and the line of tick labels under it (labels that
+    would touch their neighbour are left out)."""
     xticks = [v for v in nice_ticks(*xlim, target=max(2, cols // 12)) if xlim[0] <= v <= xlim[1]]
     xlabels = [format_tick(v, xticks) for v in xticks]
     axis_line = [box["h"]] * cols
@@ -288,19 +311,21 @@ def plot(
         if start > last_end + 1 and start + len(label) <= len(label_line):
             label_line[start:start + len(label)] = label
             last_end = start + len(label)
-    lines.append(" " * (margin - 1) + " " + box["corner"] + "".join(axis_line))
-    lines.append("".join(label_line).rstrip())
-    if xlabel:
-        lines.append(xlabel.center(width).rstrip())
+    return [" " * (margin - 1) + " " + box["corner"] + "".join(axis_line),
+            "".join(label_line).rstrip()]
+
+
+def _legend(series: Sequence[Series], margin: int, color: bool, unicode: bool) -> str:
+    """The legend line of the labelled series ("" when none asks for one)."""
     legend = [s for s in series if s.legend and s.label]
-    if legend:
-        sample = {"line": "━━", "steps": "━━", "dotted": "┄┄", "points": "••"} if unicode else {}
-        items = []
-        for s in legend:
-            mark = sample.get(s.style, s.marker * 2) if unicode else s.marker * 2
-            items.append(_paint_text(mark, s.color, color) + " " + s.label)
-        lines.append(" " * (margin + 1) + "   ".join(items))
-    return "\n".join(lines)
+    if not legend:
+        return ""
+    sample = {"line": "━━", "steps": "━━", "dotted": "┄┄", "points": "••"} if unicode else {}
+    items = []
+    for s in legend:
+        mark = sample.get(s.style, s.marker * 2) if unicode else s.marker * 2
+        items.append(_paint_text(mark, s.color, color) + " " + s.label)
+    return " " * (margin + 1) + "   ".join(items)
 
 
 _SPARK: Final = "▁▂▃▄▅▆▇█"
