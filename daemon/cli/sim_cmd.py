@@ -104,6 +104,26 @@ def _build(args: argparse.Namespace) -> list[EmulatedBus]:
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
+def _set_faults(buses: list[EmulatedBus], args: argparse.Namespace) -> None:
+    """The fault knobs of the command line, on every bus (ValueError for a bad one)."""
+    for bus in buses:
+        bus.faults.drop_rate = args.drop_rate
+        bus.faults.corrupt_rate = args.corrupt_rate
+        bus.faults.delay_s = args.delay_ms / 1000.0
+        bus.faults.silent_ids = set(args.silent)
+        bus.faults.validate()
+
+
+def _wait_for_a_signal(wake_r: int, received: list[int]) -> None:
+    """Sleep until a stop signal has been recorded (its handler writes to ``wake_r``)."""
+    while not received:
+        select.select([wake_r], [], [])
+        try:
+            os.read(wake_r, 64)
+        except BlockingIOError:
+            pass
+
+
 def run(args: argparse.Namespace) -> int:
     """Serve until a stop signal; always remove the links and exit 0 on one.
 
@@ -129,12 +149,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         try:
             buses = _build(args)
-            for bus in buses:
-                bus.faults.drop_rate = args.drop_rate
-                bus.faults.corrupt_rate = args.corrupt_rate
-                bus.faults.delay_s = args.delay_ms / 1000.0
-                bus.faults.silent_ids = set(args.silent)
-                bus.faults.validate()
+            _set_faults(buses, args)
         except (ValueError, TableError) as exc:  # ConfigError and UnknownModel are among these
             print(f"servoflow sim: {exc}", file=sys.stderr)
             return 2
@@ -152,12 +167,7 @@ def run(args: argparse.Namespace) -> int:
             for bus in buses:
                 print(f"  {bus_summary(bus)}")
             sys.stdout.flush()
-        while not received:
-            select.select([wake_r], [], [])
-            try:
-                os.read(wake_r, 64)
-            except BlockingIOError:
-                pass
+        _wait_for_a_signal(wake_r, received)
         print(f"servoflow sim: stopping on {signal.Signals(received[0]).name}")
         sys.stdout.flush()
         return 0
