@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
-from typing import Literal
+from typing import Any, Literal
 
 from servoflow.drivers.errors import RegisterValueError, TableError, UnknownModel, UnknownRegister
 from servoflow.drivers.families import FAMILIES, family
@@ -318,55 +318,61 @@ def _load_family(name: str, text: str, source: str) -> tuple[Family, tuple[Model
         srl_write=int(doc["status_return_level"]["write"]),
         acceleration_unit_dps2=float(doc.get("acceleration_unit_dps2", 0.0)),
     )
+    models = tuple(_load_model(doc, fam, model_name, spec, f"{source}: models.{model_name}")
+                   for model_name, spec in doc["models"].items())
+    return fam, models
+
+
+def _load_registers(doc: Mapping[str, Any], fam: Family, spec: Mapping[str, Any],
+                    where: str) -> dict[str, Register]:
+    """A model's registers: its register sets in order, then its own defaults over them."""
     sets: Mapping[str, Mapping[str, Mapping[str, object]]] = doc["register_sets"]
-    out: list[Model] = []
-    for model_name, spec in doc["models"].items():
-        where = f"{source}: models.{model_name}"
-        defaults: dict[str, int] = dict(spec.get("defaults", {}))
-        defaults.setdefault("model_number", int(spec["number"]))
-        if "firmware" in spec:
-            defaults.setdefault("firmware_version", int(spec["firmware"]))
-        regs: dict[str, Register] = {}
-        for set_name in spec["sets"]:
-            for reg_name, entry in sets[set_name].items():
-                if reg_name in regs:
-                    raise ValueError(f"{where}: register {reg_name} defined twice")
-                address = int(entry["addr"])  # type: ignore[call-overload]
-                regs[reg_name] = Register(
-                    name=reg_name,
-                    address=address,
-                    size=int(entry["size"]),  # type: ignore[call-overload]
-                    writable=entry["access"] == "RW",
-                    eeprom=address < fam.eeprom_end,
-                    sign_bit=entry.get("sign_bit"),  # type: ignore[arg-type]
-                    signed=bool(entry.get("signed", False)),
-                    default=int(entry.get("default", 0)),  # type: ignore[call-overload]
-                )
-        for reg_name, value in defaults.items():
-            if reg_name not in regs:
-                raise ValueError(f"{where}: default for unknown register {reg_name}")
-            regs[reg_name] = _replace_default(regs[reg_name], int(value))
-        out.append(
-            Model(
-                name=model_name,
-                family=name,
-                number=int(spec["number"]),
-                resolution=int(spec["resolution"]),
-                range_deg=float(spec["range_deg"]),
-                centre=int(spec["centre"]),
-                registers=MappingProxyType(dict(sorted(regs.items(), key=lambda kv: kv[1].address))),
-                baud_codes=_int_keys(doc["baud_codes"][spec["baud_codes"]]),  # type: ignore[arg-type]
-                hardware_error_bits=_int_keys(doc["hardware_error_bits"]),  # type: ignore[arg-type]
-                max_speed_dps=float(spec["max_speed_dps"]),
-                velocity_unit_dps=float(spec.get("velocity_unit_dps", 0.0)),
-                firmware=regs["firmware_version"].default if "firmware_version" in regs else 0,
-                operating_modes=MappingProxyType(dict(doc["operating_modes"][spec["operating_modes"]])),
-                indirect=tuple(
-                    (int(a), int(d), int(n)) for a, d, n in spec.get("indirect", ())  # type: ignore[misc]
-                ),
+    defaults: dict[str, int] = dict(spec.get("defaults", {}))
+    defaults.setdefault("model_number", int(spec["number"]))
+    if "firmware" in spec:
+        defaults.setdefault("firmware_version", int(spec["firmware"]))
+    regs: dict[str, Register] = {}
+    for set_name in spec["sets"]:
+        for reg_name, entry in sets[set_name].items():
+            if reg_name in regs:
+                raise ValueError(f"{where}: register {reg_name} defined twice")
+            address = int(entry["addr"])  # type: ignore[call-overload]
+            regs[reg_name] = Register(
+                name=reg_name,
+                address=address,
+                size=int(entry["size"]),  # type: ignore[call-overload]
+                writable=entry["access"] == "RW",
+                eeprom=address < fam.eeprom_end,
+                sign_bit=entry.get("sign_bit"),  # type: ignore[arg-type]
+                signed=bool(entry.get("signed", False)),
+                default=int(entry.get("default", 0)),  # type: ignore[call-overload]
             )
-        )
-    return fam, tuple(out)
+    for reg_name, value in defaults.items():
+        if reg_name not in regs:
+            raise ValueError(f"{where}: default for unknown register {reg_name}")
+        regs[reg_name] = _replace_default(regs[reg_name], int(value))
+    return regs
+
+
+def _load_model(doc: Mapping[str, Any], fam: Family, model_name: str, spec: Mapping[str, Any],
+                where: str) -> Model:
+    regs = _load_registers(doc, fam, spec, where)
+    return Model(
+        name=model_name,
+        family=fam.name,
+        number=int(spec["number"]),
+        resolution=int(spec["resolution"]),
+        range_deg=float(spec["range_deg"]),
+        centre=int(spec["centre"]),
+        registers=MappingProxyType(dict(sorted(regs.items(), key=lambda kv: kv[1].address))),
+        baud_codes=_int_keys(doc["baud_codes"][spec["baud_codes"]]),
+        hardware_error_bits=_int_keys(doc["hardware_error_bits"]),
+        max_speed_dps=float(spec["max_speed_dps"]),
+        velocity_unit_dps=float(spec.get("velocity_unit_dps", 0.0)),
+        firmware=regs["firmware_version"].default if "firmware_version" in regs else 0,
+        operating_modes=MappingProxyType(dict(doc["operating_modes"][spec["operating_modes"]])),
+        indirect=tuple((int(a), int(d), int(n)) for a, d, n in spec.get("indirect", ())),
+    )
 
 
 def _replace_default(register: Register, value: int) -> Register:
