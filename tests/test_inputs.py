@@ -914,3 +914,27 @@ def test_every_configurable_input_type_has_a_transport_and_no_more() -> None:
     from servoflow.daemon.inputs.transports import TRANSPORTS
 
     assert sorted(TRANSPORTS) == sorted(INPUT_TYPES)
+
+
+def test_a_new_transport_is_one_entry_in_the_table(opened: Callable[..., InputManager],
+                                                  inbox: TargetInbox, schema: TargetSchema,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """The manager builds inputs from the transport table it is given and names no transport
+    itself: a toy transport (here a datagram input under another name, with its entry in the
+    config's transport table for its bind) is served, counted and shown in the stats like any
+    other."""
+    from servoflow.config import settings
+    from servoflow.config.settings import InputTransport
+    from servoflow.daemon.inputs.transports import TRANSPORTS
+    from servoflow.daemon.inputs.udp import DatagramInput
+
+    monkeypatch.setitem(settings.INPUT_TRANSPORTS, "toy",  # type: ignore[index]
+                        InputTransport("toy", "address", "udp", "a toy datagram input"))
+
+    m = opened(spec("toy", "127.0.0.1:0", name="toy"), transports={**TRANSPORTS, "toy": DatagramInput})
+    toy = m.input("toy")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(b'{"targets": {"elbow": 12.0}}', toy.address)
+        pump(m, handled(m, "toy", 1))
+    assert inbox.drain().changed_targets(schema) == {"elbow": 12.0}
+    assert m.stats()["toy"]["accepted"] == 1
