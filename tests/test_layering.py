@@ -177,11 +177,10 @@ def console_io(modules: Mapping[str, Module]) -> list[str]:
     return problems
 
 
-def check(sources: Mapping[str, str], pending: Iterable[frozenset[str]] = ()) -> list[str]:
+def check(sources: Mapping[str, str]) -> list[str]:
     modules = parse(sources)
-    pending = set(pending)
     return (upward_imports(modules) + cli_imports(modules) + console_io(modules)
-            + [f"import cycle: {' -> '.join(c)}" for c in cycles(modules) if frozenset(c) not in pending])
+            + [f"import cycle: {' -> '.join(c)}" for c in cycles(modules)])
 
 
 # -- the repository -----------------------------------------------------------------------------
