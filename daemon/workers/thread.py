@@ -39,6 +39,7 @@ import numpy as np
 from servoflow.drivers.errors import BusError, PortGone, ServoHardwareError, UnknownRegister
 
 from ..base.clock import set_thread_realtime
+from ..base.wakeup import Wakeup
 from ..base.ratelimit import RateLimitedLog
 from ..base.latency import LatencyStats
 
@@ -107,7 +108,7 @@ class GoalMailbox:
 
     def __init__(self, n: int) -> None:
         self._lock = threading.Lock()
-        self._event = threading.Event()
+        self._event = Wakeup()
         self._goals = np.zeros(n, dtype=np.int64)
         self._active = np.zeros(n, dtype=bool)
         self._stamp = math.nan
@@ -142,10 +143,9 @@ class GoalMailbox:
         """Wait up to ``timeout`` for a snapshot newer than the last one taken.
 
         Copies it into ``goals``/``active`` and returns (input stamp, posted at), or None."""
-        if not self._event.wait(timeout):
+        if not self._event.wait(timeout):     # taking the signal clears it
             return None
         with self._lock:
-            self._event.clear()
             if self.seq == self._taken:
                 return None
             self._taken = self.seq
