@@ -93,6 +93,7 @@ class ServoMotion:
     ) -> None:
         self.model = model
         self.units = motion_units(model)
+        self._top_tick = float(model.resolution - 1)    # the highest tick of one turn
         self._rng = random.Random(rng_seed)
         self.min_position = 0.0
         self.max_position = float(model.resolution - 1)
@@ -243,14 +244,28 @@ class ServoMotion:
         if dt <= 0.0:
             return
         remaining = dt
-        while remaining > 1e-12:
-            if self._settled():
-                self.velocity = 0.0
-                self.acceleration = 0.0
-                break
-            h = min(SUBSTEP_S, remaining)
-            self._integrate(h)
-            remaining -= h
+        if self.control == "position":
+            # The speed and acceleration limits hold for the whole step (registers change
+            # between steps): worked out once, not per substep. The emulator steps every servo
+            # for every packet, so this is most of a robot's emulator's CPU.
+            vmax, amax = self.max_velocity, self.max_acceleration
+            while remaining > 1e-12:
+                if self._settled():
+                    self.velocity = 0.0
+                    self.acceleration = 0.0
+                    break
+                h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
+                self._integrate_position(h, vmax, amax)
+                remaining -= h
+        else:
+            while remaining > 1e-12:
+                if self._settled():
+                    self.velocity = 0.0
+                    self.acceleration = 0.0
+                    break
+                h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
+                self._integrate_velocity(h)
+                remaining -= h
         self._update_sensors(dt)
 
     def _settled(self) -> bool:
@@ -269,12 +284,6 @@ class ServoMotion:
             wanted = self.goal_pwm * top
         return max(-top, min(top, wanted))
 
-    def _integrate(self, h: float) -> None:
-        if self.control == "position":
-            self._integrate_position(h)
-        else:
-            self._integrate_velocity(h)
-
     def _integrate_velocity(self, h: float) -> None:
         # PWM is open loop: the motor's own rise time, not the profile, shapes the ramp.
         amax = self.max_acceleration if self.control == "velocity" else self.no_load_velocity / MOTOR_RISE_S
@@ -288,10 +297,8 @@ class ServoMotion:
         self.velocity = v_new
         self.position = bounded
 
-    def _integrate_position(self, h: float) -> None:
+    def _integrate_position(self, h: float, vmax: float, amax: float) -> None:
         distance = self._goal - self.position
-        vmax = self.max_velocity
-        amax = self.max_acceleration
         # Fastest end-of-step speed that still lets the servo stop at the goal braking at
         # amax: the state after this step must lie on v^2 = 2 a d. (Aiming at sqrt(2 a d)
         # of the distance *before* the step brakes too late on a discrete grid.)
@@ -354,4 +361,6 @@ class ServoMotion:
         if self.multi_turn:
             span = float(MULTI_TURN_TURNS * self.model.resolution)
             return max(-span, min(span, ticks))
-        return max(0.0, min(float(self.model.resolution - 1), ticks))
+        top = self._top_tick
+        # max(0.0, min(top, ticks)) without the two calls: the same for -0.0 and NaN too
+        return 0.0 if ticks <= 0.0 else ticks if ticks <= top else top

@@ -208,14 +208,14 @@ class EmulatedServo:
         reboot or :meth:`clear_hardware_error`, and the physics sets them again if the
         cause is still there."""
         m = self.motion
-        words: list[str] = []
         limit = self._get_or("temperature_limit", 0)
-        if limit and m.temperature >= limit:
-            words.append("overheating")
+        hot = bool(limit) and m.temperature >= limit
         level, after = self._overload_rule()
         self._overloaded_for = self._overloaded_for + dt if m.torque and abs(m.load) >= level else 0.0
-        if self._overloaded_for >= after:
-            words.append("overload")
+        overload = self._overloaded_for >= after
+        if not (hot or overload):
+            return      # the common case, on every packet for every servo
+        words = [word for word, on in (("overheating", hot), ("overload", overload)) if on]
         by_word = {word: bit for bit, word in self.model.hardware_error_bits.items()}
         bits = 0
         for word in words:
