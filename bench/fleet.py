@@ -22,7 +22,9 @@ Measured per robot:
 * last target: the loop's target after the stream equals the last target put, and the write
   carrying it is on the wire within one stream period of the put (goal: every robot);
 * CPU of the daemon (its process and bus worker processes, if any) over the window; the
-  emulator's beside it (it stands in for the servos, not part of the robot's cost);
+  emulator's beside it (it stands in for the servos, not part of the robot's cost); the
+  daemon's CPU by thread (the loop, the bus worker, the state encoder, the Zenoh state
+  publisher, Zenoh's callback threads and its Rust runtime), mean over the robots;
 * states received by the controller and their age (now - the state's ``time``).
 
 The robots start one after the other (each waits for the one before to tick), as robots
@@ -45,6 +47,7 @@ import multiprocessing
 import os
 import socket
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -64,6 +67,8 @@ from servoflow.daemon.service.runtime import Daemon
 SEND_HZ = 100.0
 WARMUP_S = 1.0
 SETTLE_S = 0.5       # after the last target, before the robots stop
+# Zenoh's Rust runtime names its worker threads after their pools (app-0, rx-0, tx-0, ...).
+RUST_RUNTIME_THREADS = {"app", "acc", "tx", "rx", "net"}
 JOINTS = tuple(f"s{k}" for k in range(6))   # "s5" carries the sequence number (bench/loop.py)
 LAST = {name: 10.0 + 5.0 * k for k, name in enumerate(JOINTS)}   # the stream's last target
 
@@ -88,6 +93,29 @@ def process_cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as fh:
         fields = fh.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def thread_cpu_seconds() -> dict[str, float]:
+    """CPU time (user + system) of each thread of this process, by what it does: Python
+    threads by name, Zenoh's callback threads and its Rust runtime's workers each summed."""
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for task in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{task}/stat") as fh:
+                stat = fh.read()
+        except FileNotFoundError:       # the thread ended meanwhile
+            continue
+        comm = stat[stat.index("(") + 1:stat.rindex(")")]
+        fields = stat.rsplit(")", 1)[1].split()
+        name = names.get(int(task), comm)
+        if "pyo3" in name:
+            name = "zenoh callbacks"
+        elif name == comm and comm.split("-")[0] in RUST_RUNTIME_THREADS:
+            name = "zenoh runtime"
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
 
 
 def emulator_pid() -> int | None:
@@ -116,6 +144,7 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
             recorder = RecordingInbox(daemon.inbox)
             marks: dict[str, float] = {}
             traces: list[list[tuple[float, float]]] = []
+            threads: list[dict[str, float]] = [{}, {}]     # at "measure" and at "end"
 
             def cpu() -> tuple[float, float]:
                 assert daemon.loop is not None
@@ -135,10 +164,12 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
                 elif "measure" not in marks and events["measure"].is_set():
                     marks["measure"] = time.monotonic()
                     marks["cpu"], marks["emu"] = cpu()
+                    threads[0] = thread_cpu_seconds()
                     loop.scheduler.lateness_stats.reset()
                 elif "measure" in marks and "end" not in marks and events["end"].is_set():
                     marks["end"] = time.monotonic()
                     marks["cpu_end"], marks["emu_end"] = cpu()
+                    threads[1] = thread_cpu_seconds()
                     marks["late_p99"] = loop.scheduler.lateness_stats.summary().p99
 
             daemon.run(on_tick=on_tick)
@@ -146,8 +177,10 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
             assert loop is not None
             final = dict(zip(loop.names, loop.target.tolist()))
             zenoh = daemon.zenoh.target_stats() if daemon.zenoh is not None else []
+            wall = marks.get("end", math.nan) - marks.get("measure", math.nan)
+            by_thread = {k: 100.0 * (v - threads[0].get(k, 0.0)) / wall for k, v in threads[1].items()}
             out.send({"received": recorder.received, "traces": traces, "marks": marks,
-                      "final": final, "inputs": zenoh})
+                      "final": final, "inputs": zenoh, "threads": by_thread})
 
 
 @dataclass
@@ -233,6 +266,7 @@ class RobotRow:
     late_p99_ms: float
     states: int
     state_age_p99_ms: float | None
+    threads: dict[str, float] = field(default_factory=dict)   # CPU % of the daemon's threads
 
 
 def last_latency(t_sent: float, t_recv: float | None, traces: list[list[tuple[float, float]]]) -> float | None:
@@ -263,7 +297,7 @@ def robot_row(name: str, sent: list[float], result: dict[str, Any], ages: list[f
         100.0 * (marks["cpu_end"] - marks["cpu"]) / wall,
         100.0 * (marks["emu_end"] - marks["emu"]) / wall,
         marks["late_p99"] * 1e3, len(ages),
-        float(np.percentile(measured, 99)) * 1e3 if measured else None)
+        float(np.percentile(measured, 99)) * 1e3 if measured else None, result["threads"])
 
 
 def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
@@ -345,8 +379,17 @@ def report(n: int, rate: float, rows: list[RobotRow], extra: dict[str, float]) -
               f"{sum(r.last_ms is not None and r.last_ms <= 1e3 / SEND_HZ for r in rows)}/{len(rows)}; "
               f"lost in the window: {sum(r.lost for r in rows)} of {sum(r.sent for r in rows)}",
               f"- daemon CPU per robot: mean {np.mean([r.cpu_pct for r in rows]):.1f} %, "
-              f"emulator {np.mean([r.emu_pct for r in rows]):.1f} %"]
+              f"emulator {np.mean([r.emu_pct for r in rows]):.1f} %",
+              f"- the daemon's CPU by thread, mean over the robots: {thread_breakdown(rows)}"]
     return lines
+
+
+def thread_breakdown(rows: list[RobotRow]) -> str:
+    """'loop (MainThread) 10.2 %, servoflow-bus-bus 4.1 %, ...', largest first."""
+    names = {k for r in rows for k in r.threads}
+    mean = {k: float(np.mean([r.threads.get(k, 0.0) for r in rows])) for k in names}
+    shown = [(k, v) for k, v in sorted(mean.items(), key=lambda kv: -kv[1]) if v >= 0.05]
+    return ", ".join(f"{'loop (MainThread)' if k == 'MainThread' else k} {v:.1f} %" for k, v in shown) or "-"
 
 
 def main() -> None:
