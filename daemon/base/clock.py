@@ -13,7 +13,13 @@ Measured on the development machine (2 cores, Linux, 1 kHz deadlines, 2000 ticks
 
 Linux rounds every sleep of a normal thread up by its timer slack (50 us by default), which
 dominates the lateness; lowering it for the loop thread is the single biggest gain. The
-second, short sleep corrects the error of the first without spinning.
+second, short sleep corrects the error of the first without spinning, but it is a second
+wake-up every tick, and a wake-up is not free: on a 2-core VM (2026-12-18, load average
+about 1.8, 1 kHz deadlines, 3 x 2000 ticks each, SCHED_FIFO) the two stages took 27-34 us of
+CPU per tick, one sleep 15-18 us, for the same lateness within the runs' spread (p50 20 us
+against 14-25 us, p99 41-320 us against 48-57 us). A fleet of robots on one host pays that
+per robot and per tick, so one sleep is the default (``margin=0``); the two stages remain
+available as ``RealClock(margin=...)``.
 
 On a loaded machine the loop thread also waits for a CPU after its timer fired. Where the
 process may (root, CAP_SYS_NICE, or systemd's ``CPUSchedulingPolicy=fifo``), the loop thread
@@ -92,13 +98,14 @@ def set_thread_timer_slack(ns: int) -> bool:
 class RealClock:
     """``time.monotonic`` with a precise, spin-free sleep to an absolute deadline.
 
-    ``margin`` is how early the coarse sleep wakes; the remainder is re-measured and slept
-    again, which absorbs the scheduler's rounding without burning CPU in a spin loop.
+    ``margin`` (0: one sleep, see the module docstring) is how early a first, coarse sleep
+    wakes; the remainder is then re-measured and slept again, which absorbs the scheduler's
+    rounding without burning CPU in a spin loop.
     ``timer_slack_ns`` (when not None) is applied to the thread that first sleeps, and
     ``realtime_priority`` (when not None and permitted) makes it a SCHED_FIFO thread.
     """
 
-    def __init__(self, *, margin: float = 0.0003, timer_slack_ns: int | None = 1000,
+    def __init__(self, *, margin: float = 0.0, timer_slack_ns: int | None = 1000,
                  realtime_priority: int | None = 10) -> None:
         if not (margin >= 0.0 and math.isfinite(margin)):
             raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
