@@ -4,10 +4,9 @@ state published at 100 Hz.
 
 The robot is 12 emulated servos on two buses (6 XL430 on Protocol 2.0, 6 STS3215), the
 emulator in a process of its own; the sender (and, over Zenoh, the state's subscriber) is
-another process linked to the daemon on loopback. Until the daemon has its own state
-message, the state published is a stand-in: the loop's commanded positions as JSON, built
-on the publisher's thread at each poll. Arrangements alternate, ``--repeat`` times each;
-the goal is Zenoh's lateness p99 within 1.1x of UDP's.
+another process linked to the daemon on loopback. The state published is the daemon's own
+(its state feed's, made at 100 Hz for the Zenoh publisher). Arrangements alternate,
+``--repeat`` times each; the goal is Zenoh's lateness p99 within 1.1x of UDP's.
 
     .venv/bin/python bench/zenoh_load.py [--rate 500] [--seconds 4] [--repeat 3]
 """
@@ -90,21 +89,6 @@ def send(kind: str, port: int, names: list[str], go: Any, stop: Any, out: Any) -
         session.close()
 
 
-class StandInState:
-    """The loop's commanded positions as a state message (until the daemon has its own)."""
-
-    def __init__(self, daemon: Daemon) -> None:
-        self.daemon = daemon
-
-    def latest_state_json(self, max_age: float | None = None) -> bytes | None:
-        loop = self.daemon.loop
-        if loop is None:
-            return None
-        return json.dumps({"seq": loop.ticks, "time": time.time(), "units": "deg",
-                           "joints": dict(zip(loop.names, loop.commanded.tolist())),
-                           "groups": {}}).encode()
-
-
 def run(kind: str, rate: float, seconds: float) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="servoflow-bench-") as tmp:
         zport = free_port(socket.SOCK_STREAM) if kind == "zenoh" else None
@@ -112,8 +96,6 @@ def run(kind: str, rate: float, seconds: float) -> dict[str, float]:
         config = robot(rate, Path(tmp), zenoh_port=zport, udp_port=uport)
         with EmulatorProcess(config):
             daemon = Daemon(config, clock=RealClock(realtime_priority=None))
-            source = StandInState(daemon)
-            daemon._state_source = lambda: source  # type: ignore[method-assign]
             ctx = multiprocessing.get_context("spawn")
             go, stop = ctx.Event(), ctx.Event()
             mine, theirs = ctx.Pipe()

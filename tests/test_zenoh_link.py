@@ -11,6 +11,8 @@ import json
 import math
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 import pytest
 import zenoh
@@ -203,20 +205,29 @@ def test_control_is_not_served_without_allow_control(hub: Hub, arm2: ZenohRobot)
 
 # -- liveliness, state, lifecycle ---------------------------------------------------------------
 
-class CountingState:
-    """A state source whose state changes each time ``advance`` is called."""
+class CountingFeed:
+    """A state feed whose state changes each time ``advance`` is called (handed at once to
+    its subscriber, as the feed hands a new state to a subscriber due for it)."""
 
     def __init__(self) -> None:
         self.seq = 0
+        self.sinks: list[Any] = []
+        self.rates: list[float] = []
+
+    def subscribe(self, sink: Any, rate_hz: float, name: str = "") -> Any:
+        self.sinks.append(sink)
+        self.rates.append(rate_hz)
+        return sink
+
+    def unsubscribe(self, sub: Any) -> None:
+        self.sinks.remove(sub)
 
     def advance(self) -> None:
         self.seq += 1
-
-    def latest_state_json(self, max_age: float | None = None) -> bytes | None:
-        if self.seq == 0:
-            return None
-        return json.dumps({"seq": self.seq, "time": 0.0, "units": "deg", "joints": {},
-                           "groups": {}}).encode()
+        state = SimpleNamespace(json=json.dumps({"seq": self.seq, "time": 0.0, "units": "deg",
+                                                 "joints": {}, "groups": {}}).encode())
+        for sink in self.sinks:
+            sink(state)
 
 
 def test_liveliness_and_state_come_and_go_with_the_daemon(
@@ -227,22 +238,22 @@ def test_liveliness_and_state_come_and_go_with_the_daemon(
     states: list[dict] = []
     listener = hub.session.declare_subscriber(
         "servoflow/arm3/state", lambda s: states.append(json.loads(s.payload.to_bytes())))
-    source = CountingState()
+    source = CountingFeed()
     from servoflow.daemon.service.runtime import Daemon
     monkeypatch.setattr(Daemon, "_state_source", lambda self: source)
     robot = ZenohRobot(tmp_path / "arm3", "arm3", hub, state_hz=100.0)
     try:
         wait_for(lambda: ("servoflow/arm3/alive", "SampleKind.PUT") in seen, lambda: str(seen))
-        # the state goes out when it changes, once per change
+        assert source.rates == [100.0]     # the publisher subscribed at state_hz
+        # each state the feed hands over goes out once
         for k in (1, 2, 3):
             source.advance()
             wait_for(lambda: states and states[-1]["seq"] == k, lambda: f"{states[-3:]}")
-        wait_for(lambda: robot.status()["zenoh"]["state"]["unchanged"] >= 3,
-                 lambda: "polls of an unchanged state")
         assert robot.status()["zenoh"]["state"]["published"] == 3
         assert [s["seq"] for s in states] == [1, 2, 3]
     finally:
         robot.close()
+    assert source.sinks == []              # unsubscribed when the daemon stopped
     wait_for(lambda: ("servoflow/arm3/alive", "SampleKind.DELETE") in seen, lambda: str(seen))
     assert list(hub.session.liveliness().get("servoflow/arm3/alive", timeout=1.0)) == []
     watcher.undeclare()
@@ -263,11 +274,11 @@ def test_the_state_key_carries_the_daemons_joint_state(hub: Hub, arm1: ZenohRobo
         assert last["units"] == "deg" and set(last["joints"]) == {j.name for j in arm1.config.joints}
         joint = arm1.config.joints[0].name
         assert math.isclose(last["joints"][joint]["commanded"], arm1.goal(joint), abs_tol=1.0)
-        # every poll at state_hz finds a state it has not sent yet (a state made for the
-        # previous poll is not "fresh" for this one): about half were repeats before
+        # the feed makes a state for the publisher at state_hz, each one goes out: hardly
+        # one is replaced by the next before its put
         wait_for(lambda: arm1.status()["zenoh"]["state"]["published"] >= 20, lambda: "20 publications")
         counts = arm1.status()["zenoh"]["state"]
-        assert counts["unchanged"] <= counts["published"] // 5, counts
+        assert counts["superseded"] <= counts["published"] // 5, counts
     finally:
         listener.undeclare()
 

@@ -1,8 +1,9 @@
-"""The Zenoh link's parts without a network: the state publisher's schedule, the query
+"""The Zenoh link's parts without a network: the state publisher's hand-over, the query
 queue, and the target input's guards (fake samples and queries stand in for Zenoh's)."""
 from __future__ import annotations
 
 import json
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,86 +24,76 @@ from service_rig import config, joint
 PUT, DELETE = "put", "delete"
 
 
-class FakeState:
+class FakeFeed:
+    """The state feed as the publisher sees it: a subscription, and states handed to it."""
+
     def __init__(self) -> None:
-        self.seq = 0
+        self.subs: list[tuple[Any, float, str]] = []
+        self.gone: list[Any] = []
 
-    def latest_state_json(self, max_age: float | None = None) -> bytes | None:
-        return json.dumps({"seq": self.seq}).encode() if self.seq else None
+    def subscribe(self, sink: Any, rate_hz: float, name: str = "") -> Any:
+        self.subs.append((sink, rate_hz, name))
+        return len(self.subs)
+
+    def unsubscribe(self, sub: Any) -> None:
+        self.gone.append(sub)
 
 
-# -- the state publisher ---------------------------------------------------------------------
+@dataclass
+class FakeEncoded:
+    seq: int
 
-def test_publishes_each_state_once() -> None:
-    state = FakeState()
+    @property
+    def json(self) -> bytes:
+        return json.dumps({"seq": self.seq}).encode()
+
+
+def test_publishes_each_state_once_the_newest_first() -> None:
     sent: list[bytes] = []
-    pub = StatePublisher(lambda: state, sent.append, 50.0)
-    assert pub.publish_once() is False         # no state yet
-    state.seq = 1
-    assert pub.publish_once() is True
-    assert pub.publish_once() is False         # the same state: not again
-    state.seq = 2
-    assert pub.publish_once() is True
-    assert [json.loads(s)["seq"] for s in sent] == [1, 2]
-    assert pub.stats() == {"state_hz": 50.0, "published": 2, "unchanged": 1, "errors": 0}
-    assert StatePublisher(lambda: None, sent.append, 50.0).publish_once() is False
+    pub = StatePublisher(lambda: None, sent.append, 50.0)
+    assert pub.publish_pending() is False       # nothing offered yet
+    pub.offer(FakeEncoded(1))
+    assert pub.publish_pending() is True
+    assert pub.publish_pending() is False       # the same state: not again
+    pub.offer(FakeEncoded(2))
+    pub.offer(FakeEncoded(3))                   # before 2 went out: 3 replaces it
+    assert pub.publish_pending() is True
+    assert [json.loads(s)["seq"] for s in sent] == [1, 3]
+    assert pub.stats() == {"state_hz": 50.0, "published": 2, "superseded": 1, "errors": 0}
 
 
-def test_a_failing_source_or_publish_is_counted_not_raised() -> None:
-    def broken() -> Any:
+def test_a_failing_publish_is_counted_not_raised() -> None:
+    def broken(_payload: bytes) -> None:
         raise RuntimeError("boom")
-    pub = StatePublisher(broken, lambda b: None, 10.0)
-    assert pub.publish_once() is False and pub.errors == 1
+    pub = StatePublisher(lambda: None, broken, 10.0)
+    pub.offer(FakeEncoded(1))
+    assert pub.publish_pending() is False and pub.errors == 1
+    with pytest.raises(ValueError):
+        StatePublisher(lambda: None, broken, 0.0)
 
 
-class FakeTime:
-    """The publisher's clock and wait: waiting moves time on; a publication takes ``cost``."""
-
-    def __init__(self, polls: int, cost: float = 0.0) -> None:
-        self.now = 100.0
-        self.polls_left = polls
-        self.cost = cost
-        self.waits: list[float] = []
-
-    def clock(self) -> float:
-        return self.now
-
-    def wait(self, seconds: float) -> bool:
-        assert seconds >= 0.0
-        self.waits.append(seconds)
-        self.now += seconds
-        self.polls_left -= 1
-        return self.polls_left < 0
-
-
-def test_polls_keep_to_the_rate_without_drift_or_bursts() -> None:
-    t = FakeTime(polls=10, cost=0.0)
-    times: list[float] = []
-    state = FakeState()
+def test_subscribes_at_its_rate_and_publishes_from_its_own_thread() -> None:
+    """No polling: the thread sleeps until the feed hands it a state."""
+    feed = FakeFeed()
+    got = threading.Event()
+    threads: list[str] = []
 
     def publish(_payload: bytes) -> None:
-        times.append(t.now)
-        t.now += t.cost
-        state.seq += 1
+        threads.append(threading.current_thread().name)
+        got.set()
 
-    state.seq = 1
-    pub = StatePublisher(lambda: state, publish, 20.0, clock=t.clock, wait=t.wait)
-    t.cost = 0.01       # each publication takes a fifth of the period: no drift
-    pub.run()
-    assert times == pytest.approx([100.0 + 0.05 * k for k in range(1, 11)])
-    # a publication longer than the period: the next poll comes at once, never two at once
-    t2 = FakeTime(polls=4)
-    times.clear()
-    state.seq = 1
-
-    def slow(_payload: bytes) -> None:
-        times.append(t2.now)
-        t2.now += 0.12
-        state.seq += 1
-
-    StatePublisher(lambda: state, slow, 20.0, clock=t2.clock, wait=t2.wait).run()
-    assert t2.waits[1:] == [0.0] * 4     # the fifth wait ends the run
-    assert len(times) == 4
+    pub = StatePublisher(lambda: feed, publish, 20.0)
+    pub.start()
+    try:
+        assert [(rate, name) for _, rate, name in feed.subs] == [(20.0, "zenoh")]
+        sink = feed.subs[0][0]
+        sink(FakeEncoded(7))                    # as the feed's encoding thread does
+        assert got.wait(10.0)                   # a bound, not a timing
+        assert threads == ["servoflow-zenoh-state"] and pub.published == 1
+    finally:
+        pub.stop()
+    assert feed.gone == [1]                     # unsubscribed on stop
+    assert not pub._runner.alive
 
 
 # -- the query queue --------------------------------------------------------------------------

@@ -40,7 +40,6 @@ from .tuning import TuningService
 
 if TYPE_CHECKING:
     from .zenoh_link import ZenohLink
-    from ..loop.state import StateSource
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +167,7 @@ class Daemon:
         link.open()
         return link
 
-    def _state_source(self) -> StateSource | None:
+    def _state_source(self) -> StateFeed | None:
         """What the Zenoh link publishes as the state: the state feed, once the loop runs."""
         return self.state_feed if self.loop is not None else None
 

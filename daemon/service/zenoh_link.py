@@ -34,7 +34,7 @@ from ..loop.targets import TargetInbox, TargetSchema
 from .joint_state_cdr import joint_state_from_state
 from .robot_meta import robot_meta
 from .zenoh_queries import QueryServer, control_answer, json_answer, status_answer
-from .zenoh_state import StatePublisher, StateSource
+from .zenoh_state import StateFeedLike, StatePublisher
 
 log = logging.getLogger(__name__)
 
@@ -112,14 +112,15 @@ class ZenohLink:
     """One robot's Zenoh session and everything it serves.
 
     ``config`` returns the running config (a reload replaces it: meta follows);
-    ``state_source`` the daemon's state message, or None while it has none;
+    ``state_source`` the daemon's state feed (the state key subscribes to it), or None while
+    it has none;
     ``control_path`` is the control socket the status and control queries are relayed to.
     """
 
     def __init__(self, zc: ZenohConfig, *, schema: TargetSchema, inbox: TargetInbox,
                  clock: TimeFn, control_path: str | os.PathLike[str],
                  config: Callable[[], RobotConfig],
-                 state_source: Callable[[], StateSource | None],
+                 state_source: Callable[[], StateFeedLike | None],
                  session_factory: Callable[[ZenohConfig], Any] = open_session) -> None:
         self.zc = zc
         self._schema, self._inbox, self._clock = schema, inbox, clock

@@ -1,93 +1,110 @@
-"""The state publication of a Zenoh link: the daemon's latest state, at ``state_hz``.
+"""The state publication of a Zenoh link: the daemon's state, at ``state_hz``, latest wins.
 
-The publisher polls a :class:`StateSource` from its own thread and publishes only a state it
-has not published yet (its ``seq`` changed), so a slow loop is not repeated and a fast one is
-thinned to ``state_hz``, latest wins. A poll waits at most one tick of the loop (the state
-feed takes a fresh state at the next tick), on the publisher's own thread. The message carries its ``seq``, so "another seq" is "other bytes",
-and the publisher compares bytes rather than decode every state.
+The publisher is a subscriber of the daemon's state feed at ``state_hz``: the feed makes a
+state for it on its grid (the feed's rate rules: no burst after a stall, one state shared
+with every other subscriber due at that tick) and hands it over on the thread that encodes
+states, the feed's or the loop's. Handing over only keeps the newest state and wakes the
+publisher's thread, which sleeps until then and does the Zenoh put. So no thread polls, and
+nothing of Zenoh runs on the thread that encodes. A state that arrives before the previous
+one went out replaces it (``superseded``): a subscriber wants the newest state, not a queue.
 """
 from __future__ import annotations
 
 import logging
 import math
-import time
+import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 from ..base.background import BackgroundThread
-from ..loop.state import StateSource
+from ..base.wakeup import Wakeup
 
 log = logging.getLogger(__name__)
 
 
-class StatePublisher:
-    """Publishes ``source()``'s latest state through ``publish`` at most ``hz`` times a second.
+class StateFeedLike(Protocol):
+    """What the publisher needs of the daemon's state feed (daemon/loop/state.py)."""
 
-    ``source`` returns the state source, or None while the daemon has none (before the loop
-    runs). :meth:`publish_once` is one poll; :meth:`start` runs polls on a thread, which
-    waits with ``wait(seconds)`` (True: stop), by default on the stop event.
+    def subscribe(self, sink: Callable[[Any], None], rate_hz: float, name: str = "") -> Any: ...
+
+    def unsubscribe(self, sub: Any) -> None: ...
+
+
+class StatePublisher:
+    """Publishes the states ``feed()`` makes at ``hz`` through ``publish`` (the state's JSON).
+
+    ``feed`` returns the state feed, or None while the daemon has none (before the loop
+    runs). :meth:`start` subscribes and starts the publishing thread; :meth:`offer` is the
+    subscription's sink, :meth:`publish_pending` one publication (tests call both directly).
     """
 
-    def __init__(self, source: Callable[[], StateSource | None], publish: Callable[[bytes], None],
-                 hz: float, *, clock: Callable[[], float] = time.monotonic,
-                 wait: Callable[[float], bool] | None = None) -> None:
+    def __init__(self, feed: Callable[[], StateFeedLike | None], publish: Callable[[bytes], None],
+                 hz: float) -> None:
         if not (hz > 0 and math.isfinite(hz)):
             raise ValueError(f"state_hz must be a positive number, got {hz!r}")
-        self.period = 1.0 / hz
-        self._source = source
+        self.hz = float(hz)
+        self._feed = feed
         self._publish = publish
-        self._clock = clock
-        self._last: bytes | None = None
+        self._lock = threading.Lock()
+        self._pending: bytes | None = None
+        self._wake = Wakeup()
         self._runner = BackgroundThread(self.run, "servoflow-zenoh-state")
-        self._wait = wait if wait is not None else self._runner.stopping.wait
+        self._subscribed: tuple[StateFeedLike, Any] | None = None
         self.published = 0
-        self.unchanged = 0      # polls that found the state already published
+        self.superseded = 0     # states replaced by a newer one before they went out
         self.errors = 0
 
-    def publish_once(self) -> bool:
-        """One poll: True if a new state went out. Never raises."""
+    def offer(self, state: Any) -> None:
+        """The feed's sink (a state with its ``json``): keep it, wake the thread. Never blocks."""
+        payload = state.json
+        with self._lock:
+            if self._pending is not None:
+                self.superseded += 1
+            self._pending = payload
+        self._wake.set()
+
+    def publish_pending(self) -> bool:
+        """Publish the newest state offered, if there is one not yet published: True if it
+        went out. Never raises."""
+        with self._lock:
+            payload, self._pending = self._pending, None
+        if payload is None:
+            return False
         try:
-            source = self._source()
-            # Half a period: never the state this publisher sent at its last poll (which a
-            # plain "fresh" state may still be, at a low state_hz), but one another
-            # subscriber just had made is shared.
-            payload = source.latest_state_json(max_age=0.5 * self.period) if source is not None else None
-            if payload is None:
-                return False
-            if payload == self._last:
-                self.unchanged += 1
-                return False
             self._publish(payload)
-            self._last = payload
-            self.published += 1
-            return True
         except Exception:
             self.errors += 1
             if self.errors == 1 or self.errors % 1000 == 0:
                 log.exception("zenoh: publishing the state failed (%d times)", self.errors)
             return False
+        self.published += 1
+        return True
 
     def start(self) -> None:
+        """Subscribe to the feed (none yet: nothing to publish) and start the thread."""
+        feed = self._feed()
+        if feed is not None and self._subscribed is None:
+            self._subscribed = (feed, feed.subscribe(self.offer, self.hz, "zenoh"))
         self._runner.start()
 
     def stop(self, timeout: float = 2.0) -> None:
+        if self._subscribed is not None:
+            feed, sub = self._subscribed
+            self._subscribed = None
+            feed.unsubscribe(sub)
+        self._runner.stopping.set()
+        self._wake.set()            # the thread sleeps until woken: wake it to see the stop
         self._runner.stop(timeout)
 
     def run(self) -> None:
-        """Poll until told to stop: the publisher's thread (tests call it with their own
-        clock and wait)."""
-        # Deadlines rather than a fixed sleep, so the rate does not drift by the time a
-        # publication takes; a late wake-up skips to the next deadline instead of bursting.
-        next_at = self._clock()
-        while True:
-            next_at += self.period
-            now = self._clock()
-            if next_at < now:
-                next_at = now
-            if self._wait(next_at - now):
+        """Publish each state as it is offered, until stopped (the publisher's thread)."""
+        stopping = self._runner.stopping
+        while not stopping.is_set():
+            self._wake.wait(None)
+            if stopping.is_set():
                 return
-            self.publish_once()
+            self.publish_pending()
 
     def stats(self) -> dict[str, Any]:
-        return {"state_hz": 1.0 / self.period, "published": self.published,
-                "unchanged": self.unchanged, "errors": self.errors}
+        return {"state_hz": self.hz, "published": self.published,
+                "superseded": self.superseded, "errors": self.errors}
