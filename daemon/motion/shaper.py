@@ -191,6 +191,7 @@ class TargetShaper:
         self._x = np.empty(n_)
         self._xd = np.empty(n_)
         self._mask = np.empty(n_, dtype=bool)
+        self._next_arrival: tuple[float, float] | None = None   # (early, when): next_arrival's
 
     # ----------------------------------------------------------------------------- public
     def reset(self, x: ArrayLike | None = None, t: float | None = None) -> None:
@@ -198,6 +199,7 @@ class TargetShaper:
 
         ``t`` is the loop time of the reset (see ``t0``)."""
         held = self._x_tick.copy() if x is None else self._per_joint("x", x)
+        self._next_arrival = None
         self._hist[:] = held
         self._vhist[:] = np.nan
         self._run[:] = 0
@@ -229,6 +231,7 @@ class TargetShaper:
         t = self._time("t", t)
         idx = self._select(joints)
         vals = self._aligned("values", values, idx, allow_nan=False)
+        self._next_arrival = None       # the timing filter moves: ask again
         vels = None if velocities is None else self._aligned("velocities", velocities, idx, allow_nan=True)
         if idx.size == 0:
             return
@@ -322,11 +325,19 @@ class TargetShaper:
     def next_arrival(self, early: float = 0.25) -> float:
         """When the next sample of any joint is expected: its predicted arrival, ``early``
         stream periods ahead to allow for jitter; NaN while no joint has a period estimate.
-        (The bus workers keep their reads out of the way of the write that will carry it.)"""
+        (The bus workers keep their reads out of the way of the write that will carry it.)
+
+        The loop asks every tick; the answer only changes with a sample (or a reset), so it
+        is worked out once per sample and ``early``."""
+        cached = self._next_arrival
+        if cached is not None and cached[0] == early:
+            return cached[1]
         nxt = self._d
         np.multiply(self._period, 1.0 - early, out=nxt)
         nxt += self._that
-        return float(np.fmin.reduce(nxt))
+        value = float(np.fmin.reduce(nxt))
+        self._next_arrival = (early, value)
+        return value
 
     def age(self, t: float) -> FloatArray:
         """Seconds since each joint's newest sample (inf if none yet): for staleness checks."""
