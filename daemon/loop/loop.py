@@ -557,15 +557,17 @@ class ControlLoop:
         quiet = math.nan if self.stale else self.shaper.next_arrival()
         for plan in self.plans:
             idx = plan.joints
-            np.take(self.ticks_out, idx, out=plan.goals)
-            np.take(self.active, idx, out=plan.active)
+            # ndarray.take, not np.take: the function is a Python wrapper around the method,
+            # a measurable share of a 200 Hz tick with a handful of joints
+            self.ticks_out.take(idx, out=plan.goals)
+            self.active.take(idx, out=plan.active)
             stamp = math.nan
             if any_fresh:
                 # End-to-end latency is measured from the newest target this write is the
                 # first to carry.
-                np.take(self._fresh, idx, out=plan.fresh)
+                self._fresh.take(idx, out=plan.fresh)
                 if plan.fresh.any():
-                    np.take(self.target_at, idx, out=plan.received)
+                    self.target_at.take(idx, out=plan.received)
                     stamp = float(np.max(plan.received, where=plan.fresh, initial=-math.inf))
             worker = self.workers[plan.name]
             worker.mailbox.post(plan.goals, plan.active, stamp, now, quiet)
