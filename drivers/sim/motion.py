@@ -25,8 +25,10 @@ are the emulated servo's business, not the physics'.
 """
 from __future__ import annotations
 
+import functools
 import math
 import random
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from servoflow.drivers.control_table import Model, get_family
@@ -244,28 +246,23 @@ class ServoMotion:
         if dt <= 0.0:
             return
         remaining = dt
+        integrate: Callable[[float], None]
         if self.control == "position":
             # The speed and acceleration limits hold for the whole step (registers change
             # between steps): worked out once, not per substep. The emulator steps every servo
             # for every packet, so this is most of a robot's emulator's CPU.
-            vmax, amax = self.max_velocity, self.max_acceleration
-            while remaining > 1e-12:
-                if self._settled():
-                    self.velocity = 0.0
-                    self.acceleration = 0.0
-                    break
-                h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
-                self._integrate_position(h, vmax, amax)
-                remaining -= h
+            integrate = functools.partial(self._integrate_position, vmax=self.max_velocity,
+                                          amax=self.max_acceleration)
         else:
-            while remaining > 1e-12:
-                if self._settled():
-                    self.velocity = 0.0
-                    self.acceleration = 0.0
-                    break
-                h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
-                self._integrate_velocity(h)
-                remaining -= h
+            integrate = self._integrate_velocity
+        while remaining > 1e-12:
+            if self._settled():
+                self.velocity = 0.0
+                self.acceleration = 0.0
+                break
+            h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
+            integrate(h)
+            remaining -= h
         self._update_sensors(dt)
 
     def _settled(self) -> bool:
