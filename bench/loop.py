@@ -23,10 +23,11 @@ preempted by the host; ``--no-realtime`` keeps every thread a normal one.
 
     .venv/bin/python bench/loop.py [--seconds 4] [--rates 250,500,1000] [--repeat 3] [--no-realtime]
 
-With ``--subscribers N`` each rate runs the daemon twice more, with and without state
-readers: N TCP clients subscribed to the joint state at 100 Hz and one UDP output at the
-loop rate, all read by a process of their own. Reported: loop lateness p99 of both runs
-(goal: with readers within 1.1x of without) and the state's age when delivered, from the
+With ``--subscribers N`` each rate runs the daemon in ``--repeat`` pairs of runs, without and
+with state readers: N TCP clients subscribed to the joint state at 100 Hz and one UDP output
+at the loop rate, all read by a process of their own. Reported: loop lateness p99 of each
+run, and over all ticks of the runs of each kind pooled (goal: with readers within 1.1x of
+without; a single run's p99 rests on a few dozen ticks and moves with the host) and the state's age when delivered, from the
 feedback read it reports (its ``time``) to the reader's receipt, p50/p99 (goal: p99 at most
 the feedback period + 2 ms), and the part of it from the tick that made the state to the
 receipt (the state's youngest ``present_age`` is the rest: how old the read was at the tick).
@@ -57,6 +58,7 @@ import numpy as np  # noqa: E402
 
 from servoflow.config.schema import BusConfig, DaemonConfig, InputConfig, JointConfig, OutputConfig, RobotConfig
 from servoflow.daemon.base.clock import RealClock, set_thread_realtime
+from servoflow.daemon.base.latency import LatencyStats
 from servoflow.daemon.cli.demo_cmd import EmulatorProcess
 from servoflow.daemon.service.runtime import Daemon
 
@@ -80,6 +82,7 @@ class Row:
     e2e_p99_ms: float | None = None
     rss_mb: float | None = None
     pss_mb: float | None = None
+    lateness: LatencyStats | None = None     # the run's samples (pooled over runs by --subscribers)
 
 
 def rss_mb() -> float:
@@ -434,7 +437,7 @@ def daemon_run(rate: float, seconds: float, *, realtime: bool = True, worker: st
             return Row(label, rate, ticks / wall, late.p50 * 1e6, late.p99 * 1e6, late.max * 1e6,
                        loop.scheduler.overruns - int(marks["overruns"]),
                        100.0 * (marks["cpu_end"] - marks["cpu"]) / wall,
-                       e2e[0], e2e[1], marks["rss"], marks["pss"])
+                       e2e[0], e2e[1], marks["rss"], marks["pss"], loop.scheduler.lateness_stats.copy())
 
 
 
@@ -561,26 +564,41 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def pooled_p99_us(runs: list[Row]) -> float:
+    """Lateness p99 over every tick of ``runs`` together (us)."""
+    pooled = LatencyStats()
+    for r in runs:
+        if r.lateness is not None:
+            pooled.merge(r.lateness)
+    return pooled.percentile(99.0) * 1e6
+
+
 def subscribers_main(args: argparse.Namespace) -> int:
     realtime = not args.no_realtime
     for rate in [float(r) for r in args.rates.split(",")]:
         plain: list[Row] = []
         readers: list[Row] = []
         for rep in range(args.repeat):
-            plain.append(daemon_run(rate, args.seconds, realtime=realtime, worker=args.worker,
-                                    input_service=args.input_service))
-            readers.append(daemon_run(rate, args.seconds, realtime=realtime, worker=args.worker,
-                                      input_service=args.input_service, subscribers=args.subscribers))
+            # pairs, alternating which goes first: the host drifts over minutes
+            pair = [dict(), dict(subscribers=args.subscribers)]
+            for kwargs in (pair if rep % 2 == 0 else pair[::-1]):
+                row = daemon_run(rate, args.seconds, realtime=realtime, worker=args.worker,
+                                 input_service=args.input_service, **kwargs)
+                (readers if kwargs else plain).append(row)
             print(f"run {rep + 1}/{args.repeat}: {rate:g} Hz done", file=sys.stderr)
         rows = [median_rows(plain), *readers]
         print(table(rows))
-        base = rows[0].p99_us
-        with_readers = float(np.median([r.p99_us for r in readers]))
-        print(f"\n- {rate:g} Hz: lateness p99 {with_readers:.0f} us with readers, {base:.0f} us without: "
-              f"{with_readers / base:.2f}x ({'ok' if with_readers <= 1.1 * base else 'MISSED'} <= 1.1x); the state "
-              "age goal is p99 <= feedback period (20 ms at 50 Hz) + 2 ms")
-    print(f"\n(median of {args.repeat} runs without readers, each run with readers listed; {args.seconds:g} s "
-          f"each; {args.subscribers} TCP subscribers at {SUBSCRIBER_HZ:g} Hz and a UDP output at the loop rate; "
+        ratios = [r.p99_us / p.p99_us for p, r in zip(plain, readers)]
+        pooled_plain, pooled_readers = pooled_p99_us(plain), pooled_p99_us(readers)
+        pooled = pooled_readers / pooled_plain
+        print(f"\n- {rate:g} Hz: lateness p99 per pair (without / with readers, us): "
+              + ", ".join(f"{p.p99_us:.0f} / {r.p99_us:.0f}" for p, r in zip(plain, readers))
+              + f"; median ratio {float(np.median(ratios)):.2f}x; over all ticks pooled {pooled_plain:.0f} / "
+              f"{pooled_readers:.0f} us = {pooled:.2f}x ({'ok' if pooled <= 1.1 else 'MISSED'} <= 1.1x); "
+              "the state age goal is p99 <= feedback period (20 ms at 50 Hz) + 2 ms")
+    print(f"\n({args.repeat} pairs of runs, without and with readers, alternating which goes first; "
+          f"{args.seconds:g} s each; the first row is the median of the runs without readers; "
+          f"{args.subscribers} TCP subscribers at {SUBSCRIBER_HZ:g} Hz and a UDP output at the loop rate; "
           f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at the end)")
     return 0
 

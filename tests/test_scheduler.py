@@ -116,6 +116,23 @@ def test_latency_percentiles_match_numpy() -> None:
     assert summary.as_dict(1e3)["max"] == pytest.approx(samples.max() * 1e3)
 
 
+def test_merged_latency_is_the_pooled_samples() -> None:
+    rng = np.random.default_rng(1)
+    runs = [rng.lognormal(mean=math.log(m), sigma=0.5, size=5_000) for m in (40e-6, 60e-6, 200e-6)]
+    pooled = LatencyStats()
+    for run in runs:
+        stats = LatencyStats()
+        for s in run:
+            stats.record(float(s))
+        pooled.merge(stats)
+    every = np.concatenate(runs)
+    assert pooled.count == every.size and pooled.max == pytest.approx(every.max())
+    assert pooled.percentile(99.0) == pytest.approx(float(np.percentile(every, 99.0)), rel=0.03)
+    twin = pooled.copy()
+    twin.record(1.0)
+    assert twin.count == pooled.count + 1 and pooled.max < 1.0
+
+
 def test_latency_edge_values() -> None:
     stats = LatencyStats()
     assert stats.percentile(99) == 0.0

@@ -71,6 +71,19 @@ class LatencyStats:
         if value > self.max:
             self.max = value
 
+    def merge(self, other: LatencyStats) -> None:
+        """Add ``other``'s samples to these (pooling runs: the percentiles of the union, not
+        a median of per-run percentiles)."""
+        self._counts += other._counts
+        self.count += other.count
+        self.total += other.total
+        self.max = max(self.max, other.max)
+
+    def copy(self) -> LatencyStats:
+        twin = LatencyStats()
+        twin.merge(self)
+        return twin
+
     def reset(self) -> None:
         self._counts[:] = 0
         self.count = 0
