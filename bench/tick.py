@@ -11,7 +11,9 @@ thread (on shared cores, time spent preempted by a neighbour is not the loop's).
 * ``stream``: a 100 Hz stream of sines on every joint, well inside the limits, no caps;
 * ``caps+limits``: the same stream reaching past the limits, with velocity and
   acceleration caps (clamping, capping and braking into the limits on most ticks);
-* ``wrap``: the stream with four continuous-rotation joints going round and round.
+* ``wrap``: the stream with four continuous-rotation joints going round and round;
+* ``stream+state``: the stream, with a state subscriber at the loop rate (the joint state
+  copied, encoded and handed to a sink every tick, on the loop thread, as at 400 Hz and up).
 
     .venv/bin/python bench/tick.py [--ticks 20000] [--repeat 3] [--rate 1000]
 """
@@ -30,13 +32,14 @@ from servoflow.config.schema import BusConfig, DaemonConfig, JointConfig, RobotC
 from servoflow.daemon.base.clock import Jitter, SimClock
 from servoflow.daemon.loop.gcpolicy import GcPolicy
 from servoflow.daemon.loop.loop import ControlLoop
+from servoflow.daemon.loop.state import StateFeed
 from servoflow.daemon.loop.targets import TargetInbox, TargetMessage, TargetSchema
 from servoflow.drivers.sim.mock import MockBus
 
 MODEL = "XL430-W250"
 JOINTS = 12
 SEND_HZ = 100.0
-SCENARIOS = ("hold", "stream", "caps+limits", "wrap")
+SCENARIOS = ("hold", "stream", "caps+limits", "wrap", "stream+state")
 
 
 def build(scenario: str, rate: float) -> tuple[ControlLoop, SimClock, TargetInbox, list[str]]:
@@ -65,6 +68,10 @@ def build(scenario: str, rate: float) -> tuple[ControlLoop, SimClock, TargetInbo
     loop.start()
     for worker in loop.workers.values():
         worker.service = lambda: None  # type: ignore[method-assign]  # time the loop, not the mock bus
+    if scenario == "stream+state":
+        feed = StateFeed(clock=clock.monotonic, threaded=False)
+        feed.attach(loop)
+        feed.subscribe(lambda state: None, rate, "bench")
     return loop, clock, inbox, [j.name for j in joints]
 
 

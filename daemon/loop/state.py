@@ -207,6 +207,7 @@ class StateFeed:
         self._block: np.ndarray | None = None
         self._stale_for: Any = None    # the config self._stale was computed for
         self._stale = np.empty(0)
+        self._no_leader = np.empty(0)
         self._lock = threading.Lock()
         self._subs: tuple[Subscription, ...] = ()
         self._slot: Snapshot | None = None
@@ -236,6 +237,7 @@ class StateFeed:
         # order as their reads did (the wall clock may be stepped meanwhile).
         self._wall_offset = self.wall() - self._clock()
         self._half_tick = 0.5 * loop.period
+        self._no_leader = np.full(loop.n, np.nan)      # read-only by convention, as a snapshot's
         self._loop = loop
         loop.tick_observers.append(self.on_tick)  # type: ignore[attr-defined]
         if self.threaded and self._thread is None:
@@ -351,15 +353,17 @@ class StateFeed:
             values[_VELOCITY, idx] = w.velocity
             values[_LOAD, idx] = w.load
             up[idx] = w.up
-            for pos, k in enumerate(idx):
-                h = w.health[pos]
-                values[_TEMPERATURE, k] = h.temperature
-                values[_VOLTAGE, k] = h.voltage
+            # one list per row: a numpy item assignment per joint costs more than the joint's text
+            health = w.health
+            values[_TEMPERATURE, idx] = [h.temperature for h in health]
+            values[_VOLTAGE, idx] = [h.voltage for h in health]
+            for pos, h in enumerate(health):
                 if h.faults:
-                    faults[k] = tuple(h.faults)
+                    faults[idx[pos]] = tuple(h.faults)
         guard = getattr(loop, "protection", None)     # None: no joint asks for it
         limits = tuple(limits_fields(guard.joint(k)) for k in range(loop.n)) if guard is not None else ()
-        return Snapshot(now, values, up, tuple(faults), loop.leaders.values(now), due, limits)
+        leader = loop.leaders.values(now) if loop.leaders else self._no_leader
+        return Snapshot(now, values, up, tuple(faults), leader, due, limits)
 
     # -- publishing (publisher thread, or the loop thread) -------------------------------------------------------------
     def _run(self) -> None:
