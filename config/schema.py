@@ -181,7 +181,8 @@ class LeaderConfig:
     ``offset`` and ``invert`` mean what a joint's do, for the leader servo. ``range``
     (lo, hi): the leader angle ``lo`` maps onto the joint's ``min``, ``hi`` onto its
     ``max``, linearly, and beyond them stays at the end (a gripper trigger); None: the
-    leader's angle is the joint's target as it is.
+    leader's angle is the joint's target as it is. ``smoothing``: the time constant (s) of
+    the low-pass prefilter on the readings, 0 for none.
     """
 
     joint: str
@@ -191,6 +192,7 @@ class LeaderConfig:
     offset: float = default("leader.offset")
     invert: bool = default("leader.invert")
     range: tuple[float, float] | None = default("leader.range")
+    smoothing: float = default("leader.smoothing")
 
     @property
     def name(self) -> str:

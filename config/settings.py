@@ -157,6 +157,9 @@ ZENOH_LOCAL_PROTOCOLS: tuple[str, ...] = ("unixsock-stream",)
 # A follower bus carries joints the loop commands; a leader bus carries hand-moved servos
 # that are only read (docs/guides/leader-arm.md).
 BUS_ROLES: tuple[str, ...] = ("follower", "leader")
+# The leader prefilter's default time constant (s): chosen by an offline run of the teleop
+# bench's trajectory (docs/guides/leader-arm.md, "Detent steps and `smoothing`").
+LEADER_SMOOTHING_S = 0.025
 
 # From this loop rate up, "auto" bus workers run as processes: below it a worker thread's
 # share of the interpreter lock costs the loop little (bench/README.md, "Control loop").
@@ -353,6 +356,13 @@ SETTINGS: tuple[Setting, ...] = (
             "(a gripper trigger; `[80, -10]` maps the other way round); unset, the joint takes "
             "the leader's angle as it is (`servoflow calibrate --range JOINT` measures it)", None, unit="units",
             shown_type="array of 2 different numbers", shown_default="none (1:1)"),
+    Setting("leader", "smoothing", "number",
+            "time constant of a low-pass prefilter on this leader's readings (critically damped, "
+            "second order), after `range` and the joint's limits: the leader's detent steps reach "
+            "the follower with a continuous acceleration, for about twice this much extra lag; "
+            "0 passes the readings as they are ([leader arms](../guides/leader-arm.md))",
+            LEADER_SMOOTHING_S, unit="s", at_least=0.0, at_most=1.0,
+            short="s: smooths the leader's detent steps; 0 = off"),
     # load and heat protection (docs/guides/protecting-servos.md)
     Setting("joint", "max_load", "number",
             "grip force limit: when the present load passes it, the command is pulled back towards "

@@ -85,7 +85,7 @@ def test_the_loader_reads_every_key_of_the_table() -> None:
     doc["bus"].append({"name": "hand", "protocol": "feetech-sts", "port": "/dev/ttyUSB9",
                        "baudrate": 1_000_000, "role": "leader"})
     doc["leader"] = [{"joint": "wrist", "bus": "hand", "id": 4, "model": "STS3215", "offset": 2.0,
-                      "invert": True, "range": [0.0, 30.0]}]
+                      "invert": True, "range": [0.0, 30.0], "smoothing": 0.05}]
     doc["joint"][0] |= {"mode": "position", "offset": 1.0, "invert": True, "max_velocity": 90.0,
                         "max_acceleration": 900.0, "approach_velocity": 10.0, "period": 360.0,
                         "park": 0.0, "temperature": {"warn": 50.0, "limit": 60.0, "action": "release"},

@@ -13,6 +13,12 @@ taken 1:1 as the joint's target, or, with ``range = [a, b]``, mapped linearly so
 is the joint's ``min`` and ``b`` its ``max`` (and held at the ends beyond them). With
 ``[daemon] leader_priority`` a joint whose leader answered within ``stale_after`` takes no
 target from another input (:meth:`TargetInbox.claim`).
+
+Between the reading and the inbox sits the leader's ``smoothing`` prefilter
+(:mod:`.leader_filter`): range mapping, then the joint's limits, then the filter, so what the
+inbox gets is within the limits and smooth. ``status``/``values`` show the leader's mapped
+angle before the filter: what the hand did, the action a recorder pairs with the follower's
+observation; the follower's own commanded angle shows the smoothing.
 """
 from __future__ import annotations
 
@@ -29,6 +35,7 @@ from servoflow.config.schema import LeaderConfig, RobotConfig
 from servoflow.drivers.errors import BusError
 
 from ..workers.leader import LeaderWorker, ReadOnlyBus
+from .leader_filter import LeaderFilter
 from .startup import START_READ_ATTEMPTS, StartupError, joint_units
 from .targets import TargetInbox, TargetMessage
 
@@ -90,6 +97,10 @@ class LeaderInput:
         self._lo = np.array([j.min for j in config.joints])
         self._hi = np.array([j.max for j in config.joints])
         self._wraps = np.array([j.period is not None for j in config.joints])
+        smoothing = [0.0] * n
+        for e in config.leaders:
+            smoothing[names.index(e.joint)] = float(e.smoothing)
+        self.filter = LeaderFilter(smoothing, [j.period for j in config.joints])
 
     def __bool__(self) -> bool:
         return bool(self.buses)
@@ -176,11 +187,17 @@ class LeaderInput:
             k = int(lb.joints[pos])
             angle = map_angle(lb.units[pos].from_ticks(int(ticks)), e.range, self._lo[k], self._hi[k])
             self.value[k] = angle
+            # back after a silence the loop called stale: start the filter at the reading
+            comeback = not (at - self.read_at[k] <= self.stale_after)
             self.read_at[k] = at
             if not self._wraps[k] and not self._lo[k] <= angle <= self._hi[k]:
                 # the loop clamps it; clipped here it also stays within the inbox's one-turn rule
                 angle = min(max(angle, self._lo[k]), self._hi[k])
                 clamped.append(e.joint)
+            angle = self.filter.reset(k, angle, at) if comeback else self.filter.update(k, angle, at)
+            if not self._wraps[k]:
+                # a filter moving fast towards a limit may overshoot it a little
+                angle = min(max(angle, self._lo[k]), self._hi[k])
             targets[e.joint] = angle
         if self.priority:
             self._update_claims(lb, at)
