@@ -181,3 +181,76 @@ def test_a_detent_step_reaches_the_follower_with_continuous_acceleration(tmp: Pa
     assert jerk_plain > 0.5 * (2 * math.pi * 3.0) ** 2 * DETENT * RATE
     # with it the jerk stays near what the cascade gives continuously (4e4 deg/s^3 here)
     assert jerk_smooth < 6.0e4 < jerk_plain / 10
+
+
+# -- in the leader input: comeback, short misses, range and limits ------------------------------
+
+def test_a_leader_back_after_going_stale_starts_its_filter_at_the_reading() -> None:
+    from test_leader import Teleop
+
+    t = Teleop(stale_after=0.2)
+    filt = t.loop.leaders.filter
+    t.move_leader(40.0)
+    t.run(1.0)
+    assert filt.x[0] == pytest.approx(40.0, abs=0.1)
+    t.hand.silent_ids.add(7)
+    t.move_leader(-40.0)
+    t.run(0.5)                                    # longer than stale_after
+    t.hand.silent_ids.clear()
+    t.run(1.0 / 100.0)                            # one read back
+    assert filt.x[0] == pytest.approx(-40.0, abs=0.1) and filt.v[0] == 0.0
+
+
+def test_a_short_miss_keeps_the_filter_going_over_the_longer_interval() -> None:
+    from test_leader import Teleop
+
+    t = Teleop(stale_after=0.2)
+    filt = t.loop.leaders.filter
+    t.run(0.5)
+    t.hand.silent_ids.add(7)
+    t.move_leader(40.0)
+    t.run(0.05)                                   # shorter than stale_after
+    t.hand.silent_ids.clear()
+    t.run(1.0 / 100.0)
+    # filtered over the whole gap from the last reading, not reset to the new one
+    assert 0.0 < filt.x[0] < 40.0 * exact_step(np.array([0.07]), filt.tau[0])[0] + 1e-6
+
+
+@pytest.mark.parametrize("span, far", [((0.0, 50.0), 80.0), (None, 120.0)])
+def test_smoothing_comes_after_range_and_the_limits(span: tuple[float, float] | None, far: float) -> None:
+    rig = LeaderInputRig(span)
+    rig.read(-far, 10.0)
+    for k in range(1, 300):
+        # a fast sweep up into the joint's max (90) and held beyond it: the filter would
+        # overshoot a moving input's end, the target never passes the limit
+        rig.read(min(far, -far + 2 * far * k / 40), 10.0 + 0.004 * k)
+    assert rig.targets[0] == -90.0
+    assert max(rig.targets) <= 90.0
+    assert rig.targets[-1] == pytest.approx(90.0, abs=1e-3)
+    assert np.all(np.diff(rig.targets) >= 0.0)
+
+
+class LeaderInputRig:
+    """A LeaderInput on its own: readings straight into on_read, targets out of the inbox."""
+
+    def __init__(self, span: tuple[float, float] | None) -> None:
+        from servoflow.daemon.loop.leaders import LeaderInput
+        from servoflow.drivers.control_table import get_model
+        from servoflow.drivers.units import JointUnits
+
+        config = RobotConfig(
+            daemon=DaemonConfig(rate_hz=RATE),
+            buses=(BusConfig(name="arm", protocol="feetech-sts", port="a", baudrate=1_000_000),
+                   BusConfig(name="hand", protocol="feetech-sts", port="h", baudrate=1_000_000, role="leader")),
+            joints=(JointConfig(name="j", bus="arm", id=1, model="STS3215", min=-90.0, max=90.0, f=3.0,
+                                zeta=1.0, r=0.0),),
+            leaders=(LeaderConfig(joint="j", bus="hand", id=1, model="STS3215", range=span),))
+        self.inbox = TargetInbox(TargetSchema.from_config(config))
+        self.input = LeaderInput(config, self.inbox, period=1.0 / RATE)
+        self.bus = self.input.buses[0]
+        self.bus.units = [JointUnits(get_model("STS3215", "feetech-sts"), 0.0, False)]
+        self.targets: list[float] = []
+
+    def read(self, deg: float, at: float) -> None:
+        self.input.on_read(self.bus, {1: int(self.bus.units[0].to_ticks(deg))}, at)
+        self.targets.append(float(self.inbox.drain().targets[0]))
