@@ -3,37 +3,48 @@
 A hand-like trajectory (two sines, reversals, pauses) moves six emulated STS3215 leader servos,
 snapped to the gear train's detents (29 per turn: the horn moves in 12.4 deg steps, as a
 leader arm's readings do); six STS3215 follower servos sit on a second bus. Both buses are
-emulated in this process with wire timing at 1 Mbps. In the same run:
+emulated by ``servoflow sim --wire-timing`` (1 Mbps) in a process of its own, raised above the
+daemon's threads where permitted, as servos answer from their own CPUs; the hand is a third
+process that turns the leader servos through the emulator's hand socket (``LINK.hand``, as
+``servoflow sim move`` does). In the same run, each against its own emulator:
 
 * servoflow at 250 and 500 Hz: a leader bus (``role = "leader"``) and the follower bus,
-  every joint f = 3 Hz, zeta = 1, r = 0;
+  every joint f = 3 Hz, zeta = 1, r = 0, each leader with the default ``smoothing``
+  (``--smoothing S`` sets another, 0 none);
 * the loop users run today: read the leader, write the follower, 60 times a second, on
   scservo_sdk (GroupSyncRead of Present Position, GroupSyncWrite of Goal Position).
 
 Measured per run:
 
-* latency: from a detent step of the leader (the hand's move) to the end on the wire of the
-  first follower goal write carrying the reading that saw it (p50, p99); for servoflow the
-  write's return from the driver plus the sync write's wire time, from the follower worker's
-  trace, the reading from the leader worker;
+* latency: from a detent step of the leader (the time the hand process sent the move: the
+  servo reads it a little later, so this is conservative) to the end on the wire of the first
+  follower goal write carrying the reading that saw it (p50, p99); for servoflow the write's
+  return from the driver plus the sync write's wire time, from the follower worker's trace,
+  the reading from the leader worker;
 * peak jerk of the commanded follower trajectory (deg/s^3): servoflow's commanded angles
   at its ticks, the plain loop's goals at its ticks (third differences over tick times);
 * tracking RMS (deg) of the commanded angle against the hand's own (detent-free) trajectory,
-  and the designed lag: the RMS of the same follower run offline on the detent-free
-  trajectory at the loop rate.
+  and the designed lag: the RMS of the same chain (prefilter and follower) run offline on the
+  detent-free trajectory at the loop rate.
 
 Goals: latency p99 <= 2 loop periods + the leader read's wire time; peak jerk at least 10x
 lower than the plain loop's; tracking RMS <= the plain loop's + the designed lag.
 
-    .venv/bin/python bench/teleop.py [--seconds 8] [--rates 250,500]
+    .venv/bin/python bench/teleop.py [--seconds 8] [--rates 250,500] [--smoothing S]
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import multiprocessing
+import os
+import socket
+import subprocess
+import sys
 import tempfile
-import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,10 +55,14 @@ without_blas_threads()
 import numpy as np  # noqa: E402
 
 from servoflow.config.loader import parse_config  # noqa: E402
+from servoflow.config.settings import LEADER_SMOOTHING_S  # noqa: E402
+from servoflow.daemon.base.clock import set_thread_realtime  # noqa: E402
+from servoflow.daemon.loop.leader_filter import LeaderFilter  # noqa: E402
 from servoflow.daemon.motion.follower import SecondOrderFollower  # noqa: E402
 from servoflow.daemon.service.runtime import Daemon  # noqa: E402
+from servoflow.drivers.bus import open_bus  # noqa: E402
 from servoflow.drivers.control_table import get_model  # noqa: E402
-from servoflow.drivers.sim.emulator import EmulatedBus  # noqa: E402
+from servoflow.drivers.sim.emulator.hand import default_socket  # noqa: E402
 from servoflow.drivers.units import JointUnits  # noqa: E402
 from servoflow.drivers.wire.codec import goal_write_bytes  # noqa: E402
 
@@ -60,6 +75,10 @@ HAND_STEP_S = 0.001
 MODEL = get_model("STS3215", "feetech-sts")
 UNITS = JointUnits(MODEL, 0.0, False)
 ADDR_GOAL, ADDR_PRESENT, ADDR_TORQUE = 42, 56, 40
+# SCHED_FIFO priority of the emulator's threads, above the daemon's loop (10) and workers
+# (9): servos answer from their own CPU and are never preempted by the host.
+EMULATOR_PRIORITY = 20
+WARMUP_S = 1.0             # dropped from jerk and tracking: the follower catching up from rest
 
 
 def hand(t: float, k: int) -> float:
@@ -69,48 +88,139 @@ def hand(t: float, k: int) -> float:
 
 
 def detented(angle: float) -> float:
-    return round(angle / DETENT) * DETENT
+    """The angle a detented leader reads, on a whole tick (what the hand socket is sent)."""
+    return UNITS.from_ticks(UNITS.to_ticks(round(angle / DETENT) * DETENT))
 
 
-def read_wire_s() -> float:
-    """One Feetech sync read of N servos at BAUD: request 8 + N bytes, N replies of 8."""
-    return ((8 + N) + 8 * N) * 10.0 / BAUD
+def read_wire_s(return_delay_us: int = 0) -> float:
+    """One Feetech sync read of N servos at BAUD: request 8 + N bytes, N replies of 8, each
+    after the servo's return delay (the line is the read's until the last reply is in)."""
+    return ((8 + N) + 8 * N) * 10.0 / BAUD + N * return_delay_us * 1e-6
 
 
 def write_wire_s() -> float:
     return goal_write_bytes("feetech-sts", N) * 10.0 / BAUD
 
 
-class Hand:
-    """Moves the leader servos along the detented trajectory; logs each detent step."""
+# -- the emulator and the hand, each a process of its own ----------------------------------------
 
-    def __init__(self, bus: EmulatedBus) -> None:
-        self.bus = bus
-        self.steps: list[tuple[float, int, float]] = []    # (time, joint, new angle)
+@contextlib.contextmanager
+def emulator(config_path: Path, links: list[Path]) -> Iterator[subprocess.Popen[bytes]]:
+    """``servoflow sim --config --wire-timing`` until the block ends, once its links and hand
+    sockets are there; its threads raised to EMULATOR_PRIORITY where permitted."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from servoflow.daemon.cli.main import main; sys.exit(main())",
+         "sim", "--config", str(config_path), "--wire-timing"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30.0
+        while not all(p.exists() and Path(default_socket(p)).exists() for p in links):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+                raise RuntimeError(f"servoflow sim did not come up: {err.strip()}")
+            time.sleep(0.05)
+        yield proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def set_return_delay(link: Path, us: int) -> None:
+    """Every emulated servo on ``link`` gets a Return Delay Time of ``us`` microseconds, as
+    ``servoflow setup --return-delay`` leaves a real bus."""
+    bus = open_bus("feetech-sts", str(link), BAUD, models={k: MODEL.name for k in range(1, N + 1)})
+    try:
+        for k in range(1, N + 1):
+            with bus.eeprom_session(k) as session:
+                session.write("return_delay_time", us // 2)
+    finally:
+        bus.close()
+
+
+def raise_threads(pid: int, priority: int) -> bool:
+    """Every thread of process ``pid`` under SCHED_FIFO at ``priority``; whether any took it."""
+    done = False
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        done = set_thread_realtime(priority, int(task.name)) or done
+    return done
+
+
+def move_hand(path: str, ready: Any, go: Any, stop: Any, out: Any) -> None:
+    """The hand (child process): turns leader servo k + 1 along ``detented(hand(t, k))``
+    through the hand socket at ``path``, checking every HAND_STEP_S; hands back t0 and the
+    (send time, joint, angle) of every detent step."""
+    steps: list[tuple[float, int, float]] = []
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.connect(path)
+        replies = sock.makefile("rb")
+        ready.set()
+        go.wait()
+        t0 = time.monotonic()
+        last = [math.nan] * N
+        while not stop.is_set():
+            now = time.monotonic()
+            for k in range(N):
+                a = detented(hand(now - t0, k))
+                if a != last[k]:
+                    sent = time.monotonic()
+                    sock.sendall(b'{"op":"move","id":%d,"deg":%r}\n' % (k + 1, a))
+                    if b'"ok":true' not in replies.readline():
+                        raise RuntimeError(f"hand move of servo {k + 1} refused")
+                    steps.append((sent, k, a))
+                    last[k] = a
+            time.sleep(HAND_STEP_S)
+    out.put((t0, steps))
+
+
+class Hand:
+    """:func:`move_hand` in a child process, connected before the run starts."""
+
+    def __init__(self, hand_link: Path) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self.ready, self.go, self._stop, self._out = ctx.Event(), ctx.Event(), ctx.Event(), ctx.Queue()
+        self.proc = ctx.Process(target=move_hand, name="teleop-hand", daemon=True,
+                                args=(default_socket(hand_link), self.ready, self.go, self._stop, self._out))
         self.t0 = math.nan
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        self.steps: list[tuple[float, int, float]] = []
+
+    def connect(self) -> None:
+        self.proc.start()
+        if not self.ready.wait(30.0):
+            raise RuntimeError("the hand process did not connect to the hand socket")
 
     def start(self) -> None:
-        self.t0 = time.monotonic()
-        self._thread.start()
+        self.go.set()
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join()
+        self.t0, self.steps = self._out.get(timeout=30.0)
+        self.proc.join(5.0)
 
-    def _run(self) -> None:
-        last = [math.nan] * N
-        while not self._stop.is_set():
-            now = time.monotonic()
-            for k in range(N):
-                a = detented(hand(now - self.t0, k))
-                if a != last[k]:
-                    with self.bus.lock:
-                        self.bus.servo(k + 1).move_by_hand(UNITS.to_ticks(a))
-                    self.steps.append((now, k, a))
-                    last[k] = a
-            time.sleep(HAND_STEP_S)
+
+@contextlib.contextmanager
+def rig(tmp: Path, config_text: str, return_delay_us: int) -> Iterator[Hand]:
+    """The emulator for ``config_text`` with every servo's return delay set, and a connected
+    hand, both in processes of their own."""
+    path = tmp / "teleop.toml"
+    path.write_text(config_text)
+    links = [tmp / "arm", tmp / "hand"]
+    with emulator(path, links) as proc:
+        for link in links:
+            set_return_delay(link, return_delay_us)
+        h = Hand(tmp / "hand")
+        h.connect()
+        # after the hand connected: the thread serving it is the emulator's too
+        raise_threads(proc.pid, EMULATOR_PRIORITY)
+        try:
+            yield h
+        finally:
+            if h.proc.is_alive():
+                h._stop.set()
+                h.proc.join(5.0)
 
 
 @dataclass
@@ -138,13 +248,16 @@ def peak_jerk(t: np.ndarray, y: np.ndarray) -> float:
     return float(np.max(np.abs(j[3:-3])))
 
 
-def designed_lag(rate: float, seconds: float) -> float:
-    """RMS of the configured follower on the detent-free trajectory at ``rate``."""
+def designed_lag(rate: float, seconds: float, smoothing: float) -> float:
+    """RMS of the configured chain -- the leader prefilter, then the follower -- on the
+    detent-free trajectory read at ``rate``."""
+    prefilter = LeaderFilter([smoothing] * N, [None] * N)
     f = SecondOrderFollower([F] * N, [ZETA] * N, [0.0] * N, 0.0, integrator="exact")
     t = np.arange(0.0, seconds, 1.0 / rate)
     x = np.array([[hand(s, k) for k in range(N)] for s in t])
     f.reset(x[0], x[0], 0.0)
-    y = np.array([f.update(1.0 / rate, xi) for xi in x])
+    y = np.array([f.update(1.0 / rate, [prefilter.update(k, xi[k], s) for k in range(N)])
+                  for s, xi in zip(t, x)])
     return float(np.sqrt(np.mean((y - x) ** 2)))
 
 
@@ -157,7 +270,7 @@ def latencies(steps: list[tuple[float, int, float]], reads: list[tuple[float, di
     for t_step, k, angle in steps:
         want = int(UNITS.to_ticks(angle))
         i = int(np.searchsorted(read_t, t_step))
-        while i < len(reads) and reads[i][1].get(k + 1) != want:
+        while i < len(reads) and abs(reads[i][1].get(k + 1, -10) - want) > 1:
             i += 1
         if i >= len(reads):
             continue
@@ -167,7 +280,7 @@ def latencies(steps: list[tuple[float, int, float]], reads: list[tuple[float, di
     return np.array(out)
 
 
-def config_text(tmp: Path, rate: float) -> str:
+def config_text(tmp: Path, rate: float, smoothing: float) -> str:
     joints = "".join(f"""
 [[joint]]
 name = "j{k}"
@@ -185,6 +298,7 @@ joint = "j{k}"
 bus = "hand"
 id = {k}
 model = "STS3215"
+smoothing = {smoothing}
 """ for k in range(1, N + 1))
     return f"""
 [daemon]
@@ -208,107 +322,97 @@ role = "leader"
 {joints}"""
 
 
-def buses(tmp: Path) -> tuple[EmulatedBus, EmulatedBus]:
-    servos = [(k, "STS3215") for k in range(1, N + 1)]
-    return (EmulatedBus("feetech-sts", servos, link=tmp / "arm", wire_timing=True, name="arm").start(),
-            EmulatedBus("feetech-sts", servos, link=tmp / "hand", wire_timing=True, name="hand").start())
-
-
-def run_servoflow(rate: float, seconds: float) -> Result:
-    with tempfile.TemporaryDirectory() as d:
+def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us: int) -> Result:
+    with tempfile.TemporaryDirectory(prefix="sf-teleop-") as d:
         tmp = Path(d)
-        arm, hand_bus = buses(tmp)
-        config = parse_config(config_text(tmp, rate), "teleop.toml")
-        daemon = Daemon(config, bus_options={"margin_s": 0.05})
-        ticks: list[tuple[float, np.ndarray]] = []
-        reads: list[tuple[float, dict[int, int]]] = []
-        daemon.start()
-        try:
-            loop = daemon.loop
-            assert loop is not None
-            leaders = loop.leaders
-            original = leaders.on_read
-
-            def on_read(lb: Any, positions: Any, at: float) -> None:
-                reads.append((at, dict(positions)))
-                original(lb, positions, at)
-
-            leaders.on_read = on_read  # type: ignore[method-assign]
-            worker = loop.workers["arm"]
-            worker.enable_trace(200_000)
-            loop.tick_observers.append(lambda now: ticks.append((now, loop.commanded.copy())))
-            h = Hand(hand_bus)
-            h.start()
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                loop.tick()
-            h.stop()
-            writes = worker.take_trace()
-        finally:
-            daemon.shutdown()
-            arm.stop()
-            hand_bus.stop()
-    t = np.array([x[0] for x in ticks])
-    y = np.array([x[1] for x in ticks])
-    keep = t > h.t0 + 1.0             # the first second: the follower catching up from rest
-    lat = latencies(h.steps, reads, writes, write_wire_s())
-    return Result(f"servoflow {rate:g} Hz", 1.0 / rate, lat, peak_jerk(t[keep], y[keep]),
-                  tracking(t[keep], y[keep], h.t0), designed_lag(rate, seconds))
-
-
-def run_plain(seconds: float) -> Result:
-    import scservo_sdk as scs
-
-    with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
-        arm, hand_bus = buses(tmp)
-        try:
-            ports = {}
-            for name in ("arm", "hand"):
-                port = scs.PortHandler(str(tmp / name))
-                port.openPort()
-                port.setBaudRate(BAUD)
-                ports[name] = port
-            packet = scs.protocol_packet_handler()
-            for k in range(1, N + 1):
-                packet.write1ByteTxRx(ports["hand"], k, ADDR_TORQUE, 0)
-                packet.write1ByteTxRx(ports["arm"], k, ADDR_TORQUE, 1)
-            read = scs.GroupSyncRead(ports["hand"], packet, ADDR_PRESENT, 2)
-            write = scs.GroupSyncWrite(ports["arm"], packet, ADDR_GOAL, 2)
-            for k in range(1, N + 1):
-                read.addParam(k)
-            h = Hand(hand_bus)
-            h.start()
+        text = config_text(tmp, rate, smoothing)
+        with rig(tmp, text, return_delay_us) as h:
+            config = parse_config(text, "teleop.toml")
+            daemon = Daemon(config, bus_options={"margin_s": 0.05})
             ticks: list[tuple[float, np.ndarray]] = []
             reads: list[tuple[float, dict[int, int]]] = []
-            writes: list[tuple[float, float]] = []
-            goal = np.zeros(N)
-            deadline = time.monotonic()
-            end = deadline + seconds
-            while deadline < end:
-                deadline += 1.0 / PLAIN_HZ
-                time.sleep(max(0.0, deadline - time.monotonic()))
-                read.txRxPacket()
-                got = {k: read.getData(k, ADDR_PRESENT, 2) for k in range(1, N + 1) if read.isAvailable(k, ADDR_PRESENT, 2)}
-                t_read = time.monotonic()
-                reads.append((t_read, got))
-                write.clearParam()
-                for k, ticks_k in got.items():
-                    goal[k - 1] = UNITS.from_ticks(ticks_k)
-                    write.addParam(k, [ticks_k & 0xFF, ticks_k >> 8])
-                write.txPacket()
-                t_write = time.monotonic()
-                writes.append((t_read, t_write))
-                ticks.append((t_write, goal.copy()))
-            h.stop()
-        finally:
-            for port in ports.values():
-                port.closePort()
-            arm.stop()
-            hand_bus.stop()
+            daemon.start()
+            try:
+                loop = daemon.loop
+                assert loop is not None
+                leaders = loop.leaders
+                original = leaders.on_read
+
+                def on_read(lb: Any, positions: Any, at: float) -> None:
+                    reads.append((at, dict(positions)))
+                    original(lb, positions, at)
+
+                leaders.on_read = on_read  # type: ignore[method-assign]
+                worker = loop.workers["arm"]
+                worker.enable_trace(200_000)
+                loop.tick_observers.append(lambda now: ticks.append((now, loop.commanded.copy())))
+                h.start()
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    loop.tick()
+                h.stop()
+                writes = worker.take_trace()
+            finally:
+                daemon.shutdown()
     t = np.array([x[0] for x in ticks])
     y = np.array([x[1] for x in ticks])
-    keep = t > h.t0 + 1.0
+    keep = t > h.t0 + WARMUP_S
+    lat = latencies(h.steps, reads, writes, write_wire_s())
+    return Result(f"servoflow {rate:g} Hz", 1.0 / rate, lat, peak_jerk(t[keep], y[keep]),
+                  tracking(t[keep], y[keep], h.t0), designed_lag(rate, seconds, smoothing))
+
+
+def run_plain(seconds: float, return_delay_us: int) -> Result:
+    import scservo_sdk as scs
+
+    with tempfile.TemporaryDirectory(prefix="sf-teleop-") as d:
+        tmp = Path(d)
+        with rig(tmp, config_text(tmp, PLAIN_HZ, 0.0), return_delay_us) as h:
+            ports = {}
+            try:
+                for name in ("arm", "hand"):
+                    port = scs.PortHandler(str(tmp / name))
+                    port.openPort()
+                    port.setBaudRate(BAUD)
+                    ports[name] = port
+                packet = scs.protocol_packet_handler()
+                for k in range(1, N + 1):
+                    packet.write1ByteTxRx(ports["hand"], k, ADDR_TORQUE, 0)
+                    packet.write1ByteTxRx(ports["arm"], k, ADDR_TORQUE, 1)
+                read = scs.GroupSyncRead(ports["hand"], packet, ADDR_PRESENT, 2)
+                write = scs.GroupSyncWrite(ports["arm"], packet, ADDR_GOAL, 2)
+                for k in range(1, N + 1):
+                    read.addParam(k)
+                h.start()
+                ticks: list[tuple[float, np.ndarray]] = []
+                reads: list[tuple[float, dict[int, int]]] = []
+                writes: list[tuple[float, float]] = []
+                goal = np.zeros(N)
+                deadline = time.monotonic()
+                end = deadline + seconds
+                while deadline < end:
+                    deadline += 1.0 / PLAIN_HZ
+                    time.sleep(max(0.0, deadline - time.monotonic()))
+                    read.txRxPacket()
+                    got = {k: read.getData(k, ADDR_PRESENT, 2) for k in range(1, N + 1)
+                           if read.isAvailable(k, ADDR_PRESENT, 2)}
+                    t_read = time.monotonic()
+                    reads.append((t_read, got))
+                    write.clearParam()
+                    for k, ticks_k in got.items():
+                        goal[k - 1] = UNITS.from_ticks(ticks_k)
+                        write.addParam(k, [ticks_k & 0xFF, ticks_k >> 8])
+                    write.txPacket()
+                    t_write = time.monotonic()
+                    writes.append((t_read, t_write))
+                    ticks.append((t_write, goal.copy()))
+                h.stop()
+            finally:
+                for port in ports.values():
+                    port.closePort()
+    t = np.array([x[0] for x in ticks])
+    y = np.array([x[1] for x in ticks])
+    keep = t > h.t0 + WARMUP_S
     lat = latencies(h.steps, reads, writes, write_wire_s())
     return Result(f"plain scservo_sdk loop {PLAIN_HZ:g} Hz", 1.0 / PLAIN_HZ, lat,
                   peak_jerk(t[keep], y[keep]), tracking(t[keep], y[keep], h.t0), 0.0)
@@ -318,22 +422,35 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=8.0)
     p.add_argument("--rates", default="250,500")
+    p.add_argument("--smoothing", type=float, default=LEADER_SMOOTHING_S,
+                   help=f"every leader's smoothing (s; default {LEADER_SMOOTHING_S:g}, the config's; 0: none)")
+    p.add_argument("--return-delay", type=int, default=0, metavar="US",
+                   help="every servo's Return Delay Time (us; default 0, as `servoflow setup "
+                   "--return-delay 0` leaves a bus; the STS3215's factory value is 500)")
     args = p.parse_args(argv)
-    plain = run_plain(args.seconds)
-    rows = [run_servoflow(float(r), args.seconds) for r in args.rates.split(",")]
+    load = os.getloadavg()
+    plain = run_plain(args.seconds, args.return_delay)
+    rows = [run_servoflow(float(r), args.seconds, args.smoothing, args.return_delay)
+            for r in args.rates.split(",")]
     print("| loop | latency p50 | latency p99 | goal p99 <= | peak jerk | jerk vs plain | tracking RMS | goal RMS <= |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in [plain, *rows]:
-        goal = f"{(2 * r.period + read_wire_s()) * 1e3:.2f} ms" if r is not plain else ""
+        goal = f"{(2 * r.period + read_wire_s(args.return_delay)) * 1e3:.2f} ms" if r is not plain else ""
         rms_goal = f"{plain.rms + r.lag_rms:.2f} deg" if r is not plain else ""
         ratio = f"{plain.jerk / r.jerk:.0f}x lower" if r is not plain else ""
         print(f"| {r.label} | {np.percentile(r.latencies, 50) * 1e3:.2f} ms | "
               f"{np.percentile(r.latencies, 99) * 1e3:.2f} ms | {goal} | {r.jerk:.3g} deg/s³ | {ratio} | "
               f"{r.rms:.2f} deg | {rms_goal} |")
+    smoothing = (f"leader smoothing {args.smoothing:g} s (critically damped prefilter)" if args.smoothing > 0
+                 else "no leader smoothing")
     print(f"\n{args.seconds:g} s per run, {N} leader + {N} follower STS3215 at {BAUD} bit/s, wire timing, "
-          f"emulator in this process; detents {DETENT:.1f} deg; follower f = {F:g} Hz, zeta = {ZETA:g}, r = 0; "
-          f"leader read wire time {read_wire_s() * 1e3:.2f} ms, goal write {write_wire_s() * 1e3:.2f} ms; "
-          f"{len(plain.latencies)} / {', '.join(str(len(r.latencies)) for r in rows)} detent steps timed.")
+          f"emulator and hand in processes of their own; detents {DETENT:.1f} deg; {smoothing}; "
+          f"follower f = {F:g} Hz, zeta = {ZETA:g}, r = 0; "
+          f"return delay {args.return_delay} us; "
+          f"leader read wire time {read_wire_s(args.return_delay) * 1e3:.2f} ms, goal write {write_wire_s() * 1e3:.2f} ms; "
+          f"{len(plain.latencies)} / {', '.join(str(len(r.latencies)) for r in rows)} detent steps timed; "
+          f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at start, "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())} at the end.")
     return 0
 
 
