@@ -227,7 +227,7 @@ def rig(tmp: Path, config_text: str, return_delay_us: int) -> Iterator[Hand]:
 class Result:
     label: str
     period: float
-    latencies: np.ndarray
+    latencies: np.ndarray       # per detent step: (step -> write on the wire, step -> its reading)
     jerk: float
     rms: float
     lag_rms: float
@@ -276,8 +276,8 @@ def latencies(steps: list[tuple[float, int, float]], reads: list[tuple[float, di
             continue
         j = int(np.searchsorted(stamps, reads[i][0]))
         if j < len(writes):
-            out.append(writes[j][1] + extra - t_step)
-    return np.array(out)
+            out.append((writes[j][1] + extra - t_step, reads[i][0] - t_step))
+    return np.array(out).reshape(-1, 2)
 
 
 def config_text(tmp: Path, rate: float, smoothing: float) -> str:
@@ -438,9 +438,15 @@ def main(argv: list[str] | None = None) -> int:
         goal = f"{(2 * r.period + read_wire_s(args.return_delay)) * 1e3:.2f} ms" if r is not plain else ""
         rms_goal = f"{plain.rms + r.lag_rms:.2f} deg" if r is not plain else ""
         ratio = f"{plain.jerk / r.jerk:.0f}x lower" if r is not plain else ""
-        print(f"| {r.label} | {np.percentile(r.latencies, 50) * 1e3:.2f} ms | "
-              f"{np.percentile(r.latencies, 99) * 1e3:.2f} ms | {goal} | {r.jerk:.3g} deg/s³ | {ratio} | "
+        print(f"| {r.label} | {np.percentile(r.latencies[:, 0], 50) * 1e3:.2f} ms | "
+              f"{np.percentile(r.latencies[:, 0], 99) * 1e3:.2f} ms | {goal} | {r.jerk:.3g} deg/s³ | {ratio} | "
               f"{r.rms:.2f} deg | {rms_goal} |")
+    print("\nwhere the latency goes (p50 / p99, ms): detent step -> the leader read that saw it returned; "
+          "that read -> the goal write carrying it on the wire")
+    for r in [plain, *rows]:
+        seen, rest = r.latencies[:, 1], r.latencies[:, 0] - r.latencies[:, 1]
+        print(f"  {r.label}: {np.percentile(seen, 50) * 1e3:.2f} / {np.percentile(seen, 99) * 1e3:.2f}; "
+              f"{np.percentile(rest, 50) * 1e3:.2f} / {np.percentile(rest, 99) * 1e3:.2f}")
     smoothing = (f"leader smoothing {args.smoothing:g} s (critically damped prefilter)" if args.smoothing > 0
                  else "no leader smoothing")
     print(f"\n{args.seconds:g} s per run, {N} leader + {N} follower STS3215 at {BAUD} bit/s, wire timing, "

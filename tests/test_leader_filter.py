@@ -254,3 +254,21 @@ class LeaderInputRig:
     def read(self, deg: float, at: float) -> None:
         self.input.on_read(self.bus, {1: int(self.bus.units[0].to_ticks(deg))}, at)
         self.targets.append(float(self.inbox.drain().targets[0]))
+
+
+# -- the leader worker's read timing ----------------------------------------------------------------
+
+def test_the_time_allowed_for_a_read_is_the_median_of_the_recent_ones() -> None:
+    from servoflow.daemon.workers.leader import READ_REFRESH, READ_WINDOW, ReadAllowance
+
+    a = ReadAllowance()
+    assert not a.known
+    a.record(0.001)
+    a.record(0.003)
+    assert a.known and a.seconds == 0.003             # the longest until there are enough
+    for k in range(READ_WINDOW):
+        a.record(0.001 if k % 4 else 0.004)           # a slow read in four
+    assert a.seconds == pytest.approx(0.001)
+    for _ in range(READ_REFRESH):
+        a.record(0.009)                               # one refresh of slow reads moves it little
+    assert a.seconds == pytest.approx(0.001)

@@ -9,8 +9,13 @@ again the first time it answers, since a servo powered up anew may come back wit
 
 Each read is timed to finish just before the control loop's next deadline, so a reading is
 taken by the very next tick: the move-to-goal latency is then one period at most plus the
-read's own duration. When one read takes longer than a period, the next starts as soon as
-it is done: the bus is read as fast as its wire allows.
+read's own duration. The time allowed for a read is the median of the recent ones
+(:class:`ReadAllowance`), not a conservative bound: a read started earlier overlaps the
+previous tick and the follower's goal write, which share the CPU and (the loop) the
+interpreter lock with this thread, so it comes out slower and ends after the deadline more
+often, and a reading that misses its tick waits a whole period (bench/README.md,
+"Leader-arm teleoperation", has the measurements). When one read takes longer than a
+period, the next starts as soon as it is done: the bus is read as fast as its wire allows.
 """
 from __future__ import annotations
 
@@ -29,13 +34,18 @@ from ..base.background import BackgroundThread
 from ..base.clock import set_thread_realtime
 from ..base.latency import LatencyStats
 from ..base.ratelimit import RateLimitedLog
-from .thread import PORT_RETRY_MAX, PORT_RETRY_MIN, ReadCost
+from .thread import PORT_RETRY_MAX, PORT_RETRY_MIN
 
 log = logging.getLogger(__name__)
 
 # How long before the loop's deadline a read should be done: the reading still has to be
 # turned into targets and put into the inbox before the tick drains it.
 READ_LEAD = 0.0003
+# The time allowed for a read: this percentile of the last READ_WINDOW reads' durations
+# (about a second at 250 Hz), worked out again every READ_REFRESH reads.
+READ_QUANTILE = 50.0
+READ_WINDOW = 256
+READ_REFRESH = 16
 
 #: Called after every read cycle with the positions that answered (servo id -> ticks; empty
 #: when the read failed) and the time the read returned.
@@ -59,6 +69,28 @@ class ReadOnlyBus:
 
     def torque_off(self, ids: Sequence[int]) -> None:
         self._bus.set_torque(ids, False)
+
+
+class ReadAllowance:
+    """How long to allow for one read: :data:`READ_QUANTILE` of the recent durations (the
+    longest so far until READ_REFRESH reads are in); :attr:`known` once one read is in."""
+
+    def __init__(self) -> None:
+        self._window = np.full(READ_WINDOW, np.nan)
+        self._n = 0
+        self.seconds = math.nan
+
+    @property
+    def known(self) -> bool:
+        return self._n > 0
+
+    def record(self, duration: float) -> None:
+        self._window[self._n % READ_WINDOW] = duration
+        self._n += 1
+        if self._n < READ_REFRESH:
+            self.seconds = duration if not self.seconds >= duration else self.seconds
+        elif self._n % READ_REFRESH == 0:
+            self.seconds = float(np.nanpercentile(self._window, READ_QUANTILE))
 
 
 @dataclass
@@ -96,7 +128,7 @@ class LeaderWorker:
         self.realtime_priority = realtime_priority
         self.counters = LeaderCounters()
         self.read_time = LatencyStats()
-        self.read_cost = ReadCost(n)
+        self.allowance = ReadAllowance()
         self.present = np.zeros(n, dtype=np.int64)
         self.present_at = np.full(n, math.nan)
         self.up = True
@@ -142,7 +174,7 @@ class LeaderWorker:
         else:
             # the loop may not have ticked the deadline read for last yet
             due = max(self.deadline(), self._served + self.period)
-        cost = self.read_cost.predict(len(self.ids)) if self.read_cost.known else 0.0
+        cost = self.allowance.seconds if self.allowance.known else 0.0
         return max(due - cost - READ_LEAD, self._retry_at)
 
     def service(self) -> None:
@@ -164,7 +196,7 @@ class LeaderWorker:
             self.on_read({}, self.clock())
             return
         now = self.clock()
-        self.read_cost.record(len(self.ids), now - start)
+        self.allowance.record(now - start)
         self.read_time.record(now - start)
         self.counters.reads += 1
         self._count_rate(now)
