@@ -31,6 +31,10 @@ Goals: latency p99 <= 2 loop periods + the leader read's wire time; peak jerk at
 lower than the plain loop's; tracking RMS <= the plain loop's + the designed lag.
 
     .venv/bin/python bench/teleop.py [--seconds 8] [--rates 250,500] [--smoothing S]
+
+``--offline`` runs no emulator: it prints the table the default ``smoothing`` was chosen by,
+each prefilter form and time constant on this trajectory and its detents, simulated (reads
+jittered by up to 0.3 ms, the follower exact), against the plain loop at exactly 60 Hz.
 """
 from __future__ import annotations
 
@@ -418,6 +422,66 @@ def run_plain(seconds: float, return_delay_us: int) -> Result:
                   peak_jerk(t[keep], y[keep]), tracking(t[keep], y[keep], h.t0), 0.0)
 
 
+# -- the offline run that chose the prefilter (--offline) -----------------------------------------
+
+OFFLINE_JITTER_S = 0.0003     # reads later than their period by up to this, uniformly (seeded)
+
+
+def first_order(t: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
+    """A first-order low-pass over the same intervals, for comparison (reading held from the
+    previous read on, as the daemon's filter takes it)."""
+    x, out = u[0].copy(), [u[0].copy()]
+    for i in range(1, len(t)):
+        x = u[i] + (x - u[i]) * math.exp(-(t[i] - t[i - 1]) / tau)
+        out.append(x.copy())
+    return np.array(out)
+
+
+def second_order(t: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
+    """The daemon's own prefilter (LeaderFilter) over the reads at ``t``."""
+    f = LeaderFilter([tau] * N, [None] * N)
+    return np.array([[f.update(k, float(ui[k]), float(s)) for k in range(N)] for s, ui in zip(t, u)])
+
+
+def offline_chain(rate: float, seconds: float, form: str, tau: float, detents: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Tick times and commanded angles: reads at ``rate`` (jittered), prefilter, follower."""
+    rng = np.random.default_rng(1)
+    t = np.arange(0.0, seconds, 1.0 / rate)
+    if detents:
+        t = t + rng.uniform(0.0, OFFLINE_JITTER_S, len(t))
+    u = np.array([[detented(hand(s, k)) if detents else hand(s, k) for k in range(N)] for s in t])
+    x = u if tau == 0 else (first_order if form == "first" else second_order)(t, u, tau)
+    f = SecondOrderFollower([F] * N, [ZETA] * N, [0.0] * N, 0.0, integrator="exact")
+    f.reset(x[0], x[0], 0.0)
+    y = np.array([x[0], *(f.update(t[i] - t[i - 1], x[i]) for i in range(1, len(t)))])
+    return t, y
+
+
+def offline(rates: list[float], seconds: float) -> None:
+    """Peak jerk, tracking RMS and designed lag of each prefilter form and time constant on
+    the bench's trajectory, against the plain loop at exactly PLAIN_HZ."""
+    tp = np.arange(0.0, seconds, 1.0 / PLAIN_HZ)
+    yp = np.array([[detented(hand(s, k)) for k in range(N)] for s in tp])
+    keep = tp > WARMUP_S
+    plain_jerk = peak_jerk(tp[keep], yp[keep])
+    print(f"plain loop at {PLAIN_HZ:g} Hz, simulated: peak jerk {plain_jerk:.3g} deg/s³, "
+          f"tracking RMS {tracking(tp[keep], yp[keep], 0.0):.2f} deg\n")
+    print("| rate | prefilter | tau | peak jerk | vs plain | tracking RMS | designed lag |")
+    print("|---:|---|---:|---:|---:|---:|---:|")
+    choices = [("none", 0.0), *(("first", s) for s in (0.02, 0.03, 0.05, 0.07)),
+               *(("second", s) for s in (0.01, 0.015, 0.02, 0.025, 0.03))]
+    for rate in rates:
+        for form, tau in choices:
+            t, y = offline_chain(rate, seconds, form, tau, detents=True)
+            keep = t > WARMUP_S
+            jerk = peak_jerk(t[keep], y[keep])
+            t2, y2 = offline_chain(rate, seconds, form, tau, detents=False)
+            truth = np.array([[hand(s, k) for k in range(N)] for s in t2])
+            lag = float(np.sqrt(np.mean((y2 - truth) ** 2)))
+            print(f"| {rate:g} Hz | {form} | {tau:g} s | {jerk:.3g} deg/s³ | {plain_jerk / jerk:.1f}x | "
+                  f"{tracking(t[keep], y[keep], 0.0):.2f} deg | {lag:.2f} deg |")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=8.0)
@@ -427,7 +491,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--return-delay", type=int, default=0, metavar="US",
                    help="every servo's Return Delay Time (us; default 0, as `servoflow setup "
                    "--return-delay 0` leaves a bus; the STS3215's factory value is 500)")
+    p.add_argument("--offline", action="store_true",
+                   help="no emulator: the prefilter forms and time constants on this trajectory, simulated")
     args = p.parse_args(argv)
+    if args.offline:
+        offline([float(r) for r in args.rates.split(",")], args.seconds)
+        return 0
     load = os.getloadavg()
     plain = run_plain(args.seconds, args.return_delay)
     rows = [run_servoflow(float(r), args.seconds, args.smoothing, args.return_delay)
