@@ -200,9 +200,18 @@ class Hand:
         self.go.set()
 
     def stop(self) -> None:
+        """End the moves and take the steps made."""
         self._stop.set()
         self.t0, self.steps = self._out.get(timeout=30.0)
         self.proc.join(5.0)
+
+    def close(self) -> None:
+        """End the process, whatever state the run left it in."""
+        self._stop.set()
+        self.go.set()
+        self.proc.join(5.0)
+        if self.proc.is_alive():
+            self.proc.terminate()
 
 
 @contextlib.contextmanager
@@ -222,9 +231,7 @@ def rig(tmp: Path, config_text: str, return_delay_us: int) -> Iterator[Hand]:
         try:
             yield h
         finally:
-            if h.proc.is_alive():
-                h._stop.set()
-                h.proc.join(5.0)
+            h.close()
 
 
 @dataclass
