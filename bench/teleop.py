@@ -5,8 +5,9 @@ snapped to the gear train's detents (29 per turn: the horn moves in 12.4 deg ste
 leader arm's readings do); six STS3215 follower servos sit on a second bus. Both buses are
 emulated by ``servoflow sim --wire-timing`` (1 Mbps) in a process of its own, raised above the
 daemon's threads where permitted, as servos answer from their own CPUs; the hand is a third
-process that turns the leader servos through the emulator's hand socket (``LINK.hand``, as
-``servoflow sim move`` does). In the same run, each against its own emulator:
+process (raised likewise) that turns the leader servos through the emulator's hand socket
+(``LINK.hand``, as ``servoflow sim move`` does). Every servo's return delay is set to 0 first
+(``--return-delay``), as ``servoflow setup --return-delay 0`` leaves a real bus. In the same run, each against its own emulator:
 
 * servoflow at 250 and 500 Hz: a leader bus (``role = "leader"``) and the follower bus,
   every joint f = 3 Hz, zeta = 1, r = 0, each leader with the default ``smoothing``
@@ -226,8 +227,12 @@ def rig(tmp: Path, config_text: str, return_delay_us: int) -> Iterator[Hand]:
             set_return_delay(link, return_delay_us)
         h = Hand(tmp / "hand")
         h.connect()
-        # after the hand connected: the thread serving it is the emulator's too
+        # after the hand connected: the thread serving it is the emulator's too. The hand
+        # stands in for a person, never held up by the host: a move sent late would count
+        # the host's delay as the daemon's latency
         raise_threads(proc.pid, EMULATOR_PRIORITY)
+        if h.proc.pid is not None:
+            raise_threads(h.proc.pid, EMULATOR_PRIORITY)
         try:
             yield h
         finally:
