@@ -185,6 +185,32 @@ def test_real_clock_realtime_thread_is_released_and_not_inherited() -> None:
     assert os.sched_getscheduler(0) == os.SCHED_OTHER              # the test's own thread
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no per-thread scheduling policy here")
+def test_work_below_the_workers_runs_two_priorities_lower_then_returns() -> None:
+    seen: dict[str, object] = {}
+
+    def loop_thread() -> None:
+        clock = RealClock(realtime_priority=10)
+        clock.prepare_thread()
+        raised = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_FIFO
+        seen["raised"] = raised
+        with clock.below_workers():
+            seen["inside"] = os.sched_getparam(0).sched_priority
+        seen["after"] = os.sched_getparam(0).sched_priority
+        clock.release_threads()
+        with clock.below_workers():         # not real-time (any more): nothing changes
+            seen["normal"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=loop_thread)
+    t.start()
+    t.join()
+    if seen["raised"]:
+        assert (seen["inside"], seen["after"]) == (8, 10)
+    else:                                   # not permitted here: the block just runs
+        assert (seen["inside"], seen["after"]) == (0, 0)
+    assert seen["normal"] == os.SCHED_OTHER
+
+
 def test_windowed_latency_reports_the_last_complete_window() -> None:
     from servoflow.daemon.base.latency import WindowedLatency
 

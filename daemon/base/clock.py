@@ -32,7 +32,8 @@ import random
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -67,6 +68,17 @@ def set_thread_realtime(priority: int, native_id: int = 0) -> bool:
                   threading.current_thread().name, priority, exc)
         return False
     log.debug("thread %s runs under SCHED_FIFO priority %d", threading.current_thread().name, priority)
+    return True
+
+
+def _set_fifo(priority: int) -> bool:
+    """The calling thread's SCHED_FIFO priority changed, quietly (a thread already under
+    SCHED_FIFO, on the loop's hot path: no logging)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                              os.sched_param(priority))
+    except (AttributeError, OSError, ValueError):
+        return False
     return True
 
 
@@ -122,6 +134,24 @@ class RealClock:
             log.debug("timer slack unchanged (not supported here)")
         if self.realtime_priority is not None and set_thread_realtime(self.realtime_priority):
             self._raised.append(threading.get_native_id())
+
+    @contextmanager
+    def below_workers(self) -> Iterator[None]:
+        """Run the block two real-time priorities below the thread's own, under the bus
+        workers' (one below the loop's): work the loop thread does after handing its goals
+        over (the joint state for subscribers) then never keeps a bus worker from the CPU
+        it needs to write them. Back at the thread's priority afterwards. A no-op for a
+        thread :meth:`prepare_thread` did not make real-time."""
+        own = self.realtime_priority
+        if own is None or threading.get_native_id() not in self._raised:
+            yield
+            return
+        lowered = _set_fifo(max(1, own - 2))
+        try:
+            yield
+        finally:
+            if lowered:
+                _set_fifo(own)
 
     def release_threads(self) -> None:
         """Return the threads :meth:`prepare_thread` made real-time to the normal policy

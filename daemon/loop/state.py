@@ -35,6 +35,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -195,9 +196,12 @@ class StateFeed:
     simulated clock)."""
 
     def __init__(self, *, clock: Callable[[], float] = time.monotonic, wall: Callable[[], float] = time.time,
-                 threaded: bool = True) -> None:
+                 threaded: bool = True,
+                 below_workers: Callable[[], AbstractContextManager[None]] = nullcontext) -> None:
         self.wall = wall
         self.threaded = threaded
+        # where the loop thread encodes: the scope it does so in (RealClock.below_workers)
+        self._below_workers = below_workers
         self._loop: LoopView | None = None
         self._clock = clock
         self._epoch = clock()       # the subscriptions' common grid starts here
@@ -314,12 +318,13 @@ class StateFeed:
                 due.append(sub)
         if due is None:
             return
-        snap = self._snapshot(now, tuple(due))
-        if snap is None:
-            return
-        if not self.threaded:
-            self._publish(snap)
-            return
+        with self._below_workers():
+            snap = self._snapshot(now, tuple(due))
+            if snap is None:
+                return
+            if not self.threaded:
+                self._publish(snap)
+                return
         with self._lock:
             old = self._slot
             if old is not None:

@@ -86,7 +86,9 @@ class Daemon:
         # The joint state for subscribers, outputs and other publishers (docs/guides/state.md):
         # ``self.state_feed.subscribe(sink, rate_hz)``, ``self.state_feed.latest_state_json()``.
         # Encoded on the loop thread when it serves the inputs (docs/design/threads-and-processes.md).
-        self.state_feed = StateFeed(clock=self.clock.monotonic, threaded=not inputs_in_loop(config.daemon))
+        # There, below the bus workers' priority: the state never delays a goal write.
+        self.state_feed = StateFeed(clock=self.clock.monotonic, threaded=not inputs_in_loop(config.daemon),
+                                    below_workers=getattr(self.clock, "below_workers", contextlib.nullcontext))
         self.outputs = OutputManager(config.outputs)
         self.zenoh: ZenohLink | None = None     # with a [zenoh] table, once started
         self.control = ControlServer(self.control_path)
