@@ -212,6 +212,8 @@ class StateFeed:
         self._stale_for: Any = None    # the config self._stale was computed for
         self._stale = np.empty(0)
         self._no_leader = np.empty(0)
+        self._tails_key: tuple[Any, ...] | None = None   # what self._tails was made from
+        self._tails: list[str] = []
         self._lock = threading.Lock()
         self._subs: tuple[Subscription, ...] = ()
         self._slot: Snapshot | None = None
@@ -419,16 +421,27 @@ class StateFeed:
         # Six decimals: microseconds of age, far below any servo's resolution in either unit.
         np.round(v, 6, out=v)
         np.copyto(v, np.nan, where=np.isinf(v))
-        online = (snap.up & (v[_PRESENT_AT] <= self._stale_after(loop))).tolist()
-        tails = [tail(ok, f) for ok, f in zip(online, snap.faults)]
-        for k in range(loop.n):
-            tails[k] += snap.protection[k] if snap.protection else NO_LIMITS
-        for k in np.flatnonzero(loop.leaders.driven):
-            tails[k] += leader_field(snap.leader[k])
+        online = snap.up & (v[_PRESENT_AT] <= self._stale_after(loop))
+        tails = self._tails_for(online, snap.faults, snap.protection)
+        if loop.leaders:
+            tails = list(tails)
+            for k in np.flatnonzero(loop.leaders.driven):
+                tails[k] += leader_field(snap.leader[k])
         text = self._text.encode(seq, stamp, loop.config.daemon.units, v.T, tails, groups)
         enc = EncodedState(seq, stamp, snap.tick, text, b'{"state":' + text + b"}\n")
         self._latest = enc
         return enc
+
+    def _tails_for(self, online: np.ndarray, faults: tuple[tuple[str, ...], ...],
+                   protection: tuple[str, ...]) -> list[str]:
+        """Per joint, the text after its numbers ("online" up to the load-limit members):
+        made again only when one of them changed, which is rare from one state to the next."""
+        key = (online.tobytes(), faults, protection)
+        if key != self._tails_key:
+            base = [tail(ok, f) for ok, f in zip(online.tolist(), faults)]
+            self._tails = [b + p for b, p in zip(base, protection or (NO_LIMITS,) * len(base))]
+            self._tails_key = key
+        return self._tails
 
     def _stale_after(self, loop: LoopView) -> np.ndarray:
         """Per joint, the age of its last read beyond which it counts as offline (cached
