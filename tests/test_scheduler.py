@@ -116,6 +116,23 @@ def test_latency_percentiles_match_numpy() -> None:
     assert summary.as_dict(1e3)["max"] == pytest.approx(samples.max() * 1e3)
 
 
+def test_merged_latency_is_the_pooled_samples() -> None:
+    rng = np.random.default_rng(1)
+    runs = [rng.lognormal(mean=math.log(m), sigma=0.5, size=5_000) for m in (40e-6, 60e-6, 200e-6)]
+    pooled = LatencyStats()
+    for run in runs:
+        stats = LatencyStats()
+        for s in run:
+            stats.record(float(s))
+        pooled.merge(stats)
+    every = np.concatenate(runs)
+    assert pooled.count == every.size and pooled.max == pytest.approx(every.max())
+    assert pooled.percentile(99.0) == pytest.approx(float(np.percentile(every, 99.0)), rel=0.03)
+    twin = pooled.copy()
+    twin.record(1.0)
+    assert twin.count == pooled.count + 1 and pooled.max < 1.0
+
+
 def test_latency_edge_values() -> None:
     stats = LatencyStats()
     assert stats.percentile(99) == 0.0
@@ -166,6 +183,32 @@ def test_real_clock_realtime_thread_is_released_and_not_inherited() -> None:
     assert seen["child"] == os.SCHED_OTHER
     assert seen["released"] == os.SCHED_OTHER
     assert os.sched_getscheduler(0) == os.SCHED_OTHER              # the test's own thread
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no per-thread scheduling policy here")
+def test_work_below_the_workers_runs_two_priorities_lower_then_returns() -> None:
+    seen: dict[str, object] = {}
+
+    def loop_thread() -> None:
+        clock = RealClock(realtime_priority=10)
+        clock.prepare_thread()
+        raised = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_FIFO
+        seen["raised"] = raised
+        with clock.below_workers():
+            seen["inside"] = os.sched_getparam(0).sched_priority
+        seen["after"] = os.sched_getparam(0).sched_priority
+        clock.release_threads()
+        with clock.below_workers():         # not real-time (any more): nothing changes
+            seen["normal"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=loop_thread)
+    t.start()
+    t.join()
+    if seen["raised"]:
+        assert (seen["inside"], seen["after"]) == (8, 10)
+    else:                                   # not permitted here: the block just runs
+        assert (seen["inside"], seen["after"]) == (0, 0)
+    assert seen["normal"] == os.SCHED_OTHER
 
 
 def test_windowed_latency_reports_the_last_complete_window() -> None:

@@ -35,6 +35,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -195,9 +196,12 @@ class StateFeed:
     simulated clock)."""
 
     def __init__(self, *, clock: Callable[[], float] = time.monotonic, wall: Callable[[], float] = time.time,
-                 threaded: bool = True) -> None:
+                 threaded: bool = True,
+                 below_workers: Callable[[], AbstractContextManager[None]] = nullcontext) -> None:
         self.wall = wall
         self.threaded = threaded
+        # where the loop thread encodes: the scope it does so in (RealClock.below_workers)
+        self._below_workers = below_workers
         self._loop: LoopView | None = None
         self._clock = clock
         self._epoch = clock()       # the subscriptions' common grid starts here
@@ -207,6 +211,9 @@ class StateFeed:
         self._block: np.ndarray | None = None
         self._stale_for: Any = None    # the config self._stale was computed for
         self._stale = np.empty(0)
+        self._no_leader = np.empty(0)
+        self._tails_key: tuple[Any, ...] | None = None   # what self._tails was made from
+        self._tails: list[str] = []
         self._lock = threading.Lock()
         self._subs: tuple[Subscription, ...] = ()
         self._slot: Snapshot | None = None
@@ -236,6 +243,7 @@ class StateFeed:
         # order as their reads did (the wall clock may be stepped meanwhile).
         self._wall_offset = self.wall() - self._clock()
         self._half_tick = 0.5 * loop.period
+        self._no_leader = np.full(loop.n, np.nan)      # read-only by convention, as a snapshot's
         self._loop = loop
         loop.tick_observers.append(self.on_tick)  # type: ignore[attr-defined]
         if self.threaded and self._thread is None:
@@ -312,12 +320,13 @@ class StateFeed:
                 due.append(sub)
         if due is None:
             return
-        snap = self._snapshot(now, tuple(due))
-        if snap is None:
-            return
-        if not self.threaded:
-            self._publish(snap)
-            return
+        with self._below_workers():
+            snap = self._snapshot(now, tuple(due))
+            if snap is None:
+                return
+            if not self.threaded:
+                self._publish(snap)
+                return
         with self._lock:
             old = self._slot
             if old is not None:
@@ -351,15 +360,17 @@ class StateFeed:
             values[_VELOCITY, idx] = w.velocity
             values[_LOAD, idx] = w.load
             up[idx] = w.up
-            for pos, k in enumerate(idx):
-                h = w.health[pos]
-                values[_TEMPERATURE, k] = h.temperature
-                values[_VOLTAGE, k] = h.voltage
+            # one list per row: a numpy item assignment per joint costs more than the joint's text
+            health = w.health
+            values[_TEMPERATURE, idx] = [h.temperature for h in health]
+            values[_VOLTAGE, idx] = [h.voltage for h in health]
+            for pos, h in enumerate(health):
                 if h.faults:
-                    faults[k] = tuple(h.faults)
+                    faults[idx[pos]] = tuple(h.faults)
         guard = getattr(loop, "protection", None)     # None: no joint asks for it
         limits = tuple(limits_fields(guard.joint(k)) for k in range(loop.n)) if guard is not None else ()
-        return Snapshot(now, values, up, tuple(faults), loop.leaders.values(now), due, limits)
+        leader = loop.leaders.values(now) if loop.leaders else self._no_leader
+        return Snapshot(now, values, up, tuple(faults), leader, due, limits)
 
     # -- publishing (publisher thread, or the loop thread) -------------------------------------------------------------
     def _run(self) -> None:
@@ -410,16 +421,27 @@ class StateFeed:
         # Six decimals: microseconds of age, far below any servo's resolution in either unit.
         np.round(v, 6, out=v)
         np.copyto(v, np.nan, where=np.isinf(v))
-        online = (snap.up & (v[_PRESENT_AT] <= self._stale_after(loop))).tolist()
-        tails = [tail(ok, f) for ok, f in zip(online, snap.faults)]
-        for k in range(loop.n):
-            tails[k] += snap.protection[k] if snap.protection else NO_LIMITS
-        for k in np.flatnonzero(loop.leaders.driven):
-            tails[k] += leader_field(snap.leader[k])
+        online = snap.up & (v[_PRESENT_AT] <= self._stale_after(loop))
+        tails = self._tails_for(online, snap.faults, snap.protection)
+        if loop.leaders:
+            tails = list(tails)
+            for k in np.flatnonzero(loop.leaders.driven):
+                tails[k] += leader_field(snap.leader[k])
         text = self._text.encode(seq, stamp, loop.config.daemon.units, v.T, tails, groups)
         enc = EncodedState(seq, stamp, snap.tick, text, b'{"state":' + text + b"}\n")
         self._latest = enc
         return enc
+
+    def _tails_for(self, online: np.ndarray, faults: tuple[tuple[str, ...], ...],
+                   protection: tuple[str, ...]) -> list[str]:
+        """Per joint, the text after its numbers ("online" up to the load-limit members):
+        made again only when one of them changed, which is rare from one state to the next."""
+        key = (online.tobytes(), faults, protection)
+        if key != self._tails_key:
+            base = [tail(ok, f) for ok, f in zip(online.tolist(), faults)]
+            self._tails = [b + p for b, p in zip(base, protection or (NO_LIMITS,) * len(base))]
+            self._tails_key = key
+        return self._tails
 
     def _stale_after(self, loop: LoopView) -> np.ndarray:
         """Per joint, the age of its last read beyond which it counts as offline (cached
