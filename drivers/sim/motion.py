@@ -25,8 +25,10 @@ are the emulated servo's business, not the physics'.
 """
 from __future__ import annotations
 
+import functools
 import math
 import random
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from servoflow.drivers.control_table import Model, get_family
@@ -93,6 +95,7 @@ class ServoMotion:
     ) -> None:
         self.model = model
         self.units = motion_units(model)
+        self._top_tick = float(model.resolution - 1)    # the highest tick of one turn
         self._rng = random.Random(rng_seed)
         self.min_position = 0.0
         self.max_position = float(model.resolution - 1)
@@ -243,13 +246,22 @@ class ServoMotion:
         if dt <= 0.0:
             return
         remaining = dt
+        integrate: Callable[[float], None]
+        if self.control == "position":
+            # The speed and acceleration limits hold for the whole step (registers change
+            # between steps): worked out once, not per substep. The emulator steps every servo
+            # for every packet, so this is most of a robot's emulator's CPU.
+            integrate = functools.partial(self._integrate_position, vmax=self.max_velocity,
+                                          amax=self.max_acceleration)
+        else:
+            integrate = self._integrate_velocity
         while remaining > 1e-12:
             if self._settled():
                 self.velocity = 0.0
                 self.acceleration = 0.0
                 break
-            h = min(SUBSTEP_S, remaining)
-            self._integrate(h)
+            h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
+            integrate(h)
             remaining -= h
         self._update_sensors(dt)
 
@@ -269,12 +281,6 @@ class ServoMotion:
             wanted = self.goal_pwm * top
         return max(-top, min(top, wanted))
 
-    def _integrate(self, h: float) -> None:
-        if self.control == "position":
-            self._integrate_position(h)
-        else:
-            self._integrate_velocity(h)
-
     def _integrate_velocity(self, h: float) -> None:
         # PWM is open loop: the motor's own rise time, not the profile, shapes the ramp.
         amax = self.max_acceleration if self.control == "velocity" else self.no_load_velocity / MOTOR_RISE_S
@@ -288,10 +294,8 @@ class ServoMotion:
         self.velocity = v_new
         self.position = bounded
 
-    def _integrate_position(self, h: float) -> None:
+    def _integrate_position(self, h: float, vmax: float, amax: float) -> None:
         distance = self._goal - self.position
-        vmax = self.max_velocity
-        amax = self.max_acceleration
         # Fastest end-of-step speed that still lets the servo stop at the goal braking at
         # amax: the state after this step must lie on v^2 = 2 a d. (Aiming at sqrt(2 a d)
         # of the distance *before* the step brakes too late on a discrete grid.)
@@ -354,4 +358,6 @@ class ServoMotion:
         if self.multi_turn:
             span = float(MULTI_TURN_TURNS * self.model.resolution)
             return max(-span, min(span, ticks))
-        return max(0.0, min(float(self.model.resolution - 1), ticks))
+        top = self._top_tick
+        # max(0.0, min(top, ticks)) without the two calls: the same for -0.0 and NaN too
+        return 0.0 if ticks <= 0.0 else ticks if ticks <= top else top
