@@ -58,14 +58,6 @@ class StateUnavailable(RequestError, RuntimeError):
     """No state yet: the control loop has not started (or has stopped)."""
 
 
-class StateSource(Protocol):
-    """What a publisher that polls for the state needs (e.g. a network bridge). A poller at
-    a fixed rate passes ``max_age`` below its period, so each poll gets a state it has not
-    published yet."""
-
-    def latest_state_json(self, max_age: float | None = None) -> bytes | None: ...
-
-
 class EncodedState:
     """One state message: ``json`` is the value under "state" (``{"seq": ..., ...}``),
     ``line`` the whole ``{"state": ...}`` message with its newline, ``doc`` the decoded value
