@@ -3,7 +3,9 @@
 Two buses of another family each: the follower's Dynamixel XL430s and a Feetech STS3215
 leader bus whose servos the test turns by hand (``move_by_hand``, torque off). Every
 instruction the emulated leader bus receives is kept and decoded: nothing but reads and
-torque off ever reaches it.
+torque off ever reaches it. Every test runs with the leader bus read by a thread of the
+daemon and by a worker process of its own (``worker = "process"``); the last ones are about
+the process alone: its death, and its port after a stop.
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import pytest
 from servoflow.config.loader import load_config
 from servoflow.daemon.service.control_socket import request
 from servoflow.daemon.service.runtime import Daemon
+from servoflow.daemon.workers.leader_process import LeaderProcessWorker
 from servoflow.drivers.sim.emulator import EmulatedBus, EmulatedRobot
 from servoflow.drivers.units import JointUnits
 from servoflow.drivers.wire import wire_dxl1, wire_dxl2
@@ -55,6 +58,7 @@ protocol = "feetech-sts"
 port = "{tmp}/hand"
 baudrate = 1000000
 role = "leader"
+worker = "{leader_worker}"
 
 [[joint]]
 name = "elbow"
@@ -115,9 +119,9 @@ READS = {0x01, 0x02, 0x82}
 
 
 class Pair:
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, leader_worker: str) -> None:
         path = tmp / "pair.toml"
-        path.write_text(ROBOT.format(rate=RATE, stale=STALE, tmp=tmp, cap=CAP))
+        path.write_text(ROBOT.format(rate=RATE, stale=STALE, tmp=tmp, cap=CAP, leader_worker=leader_worker))
         self.config = load_config(path)
         self.emulator = EmulatedRobot(self.config)
         for bus in self.emulator.buses.values():
@@ -192,9 +196,11 @@ def assert_no_jump(goals: list[tuple[float, float]]) -> None:
         assert abs(b - a) <= CAP * (t2 - t1 + DELIVERY_SLACK_S) + 0.1, (t2 - t1, a, b)
 
 
-@pytest.fixture(scope="module")
-def pair(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pair]:
-    p = Pair(tmp_path_factory.mktemp("leader"))
+@pytest.fixture(scope="module", params=["thread", "process"])
+def pair(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pair]:
+    p = Pair(tmp_path_factory.mktemp("leader"), request.param)
+    worker = p.daemon.loop.leaders.buses[0].worker if p.daemon.loop is not None else None
+    assert isinstance(worker, LeaderProcessWorker) == (request.param == "process")
     yield p
     p.close()
 

@@ -2,9 +2,12 @@
 
 Every ``[[leader]]`` entry names a hand-moved servo on a leader bus and the joint it drives.
 At start each leader bus is brought up (models known or asked by ping, present positions read,
-torque off) and given a :class:`~..workers.leader.LeaderWorker`; from then on each of its
-reads becomes one target message, timestamped with the read's time, put into the same inbox
-as every other input. So the follower, limits, caps, stale handling and groups treat a leader
+torque off) and given a worker: a :class:`~..workers.leader.LeaderWorker` thread, or, where
+the bus's ``worker`` setting resolves to a process as a follower bus's would, a
+:class:`~..workers.leader_process.LeaderProcessWorker` whose readings the loop thread takes
+at the start of each tick (:meth:`LeaderInput.poll`). From then on each of its reads becomes
+one target message, timestamped with the read's time, put into the same inbox as every
+other input. So the follower, limits, caps, stale handling and groups treat a leader
 like any stream: a leader servo that stops answering sends nothing, its joint goes stale and
 holds; when it answers again the joint moves from where it is along its dynamics.
 
@@ -27,6 +30,7 @@ import math
 import statistics
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -34,7 +38,9 @@ import numpy as np
 from servoflow.config.schema import LeaderConfig, RobotConfig
 from servoflow.drivers.errors import BusError
 
+from ..workers.factory import WorkerSetup, worker_priority
 from ..workers.leader import LeaderWorker, ReadOnlyBus
+from ..workers.leader_process import LeaderProcessWorker
 from .leader_filter import LeaderFilter
 from .startup import START_READ_ATTEMPTS, StartupError, joint_units
 from .targets import TargetInbox, TargetMessage
@@ -63,7 +69,7 @@ class LeaderBus:
         self.joints = np.array(joints, dtype=np.intp)
         self.ids = tuple(e.id for e in entries)
         self.units: list[Any] = []
-        self.worker: LeaderWorker | None = None
+        self.worker: LeaderWorker | LeaderProcessWorker | None = None
         self.read_s = math.nan          # one sync read's duration, measured at start
         self.rate_hz = math.nan         # the read rate that allows
 
@@ -94,6 +100,7 @@ class LeaderInput:
         self._claimed = np.zeros(n, dtype=bool)
         for lb in self.buses:
             self.driven[lb.joints] = True
+        self._processes: tuple[LeaderProcessWorker, ...] = ()   # the workers polled each tick
         self._lo = np.array([j.min for j in config.joints])
         self._hi = np.array([j.max for j in config.joints])
         self._wraps = np.array([j.period is not None for j in config.joints])
@@ -153,11 +160,43 @@ class LeaderInput:
             log.info("leader bus %s: %d servo(s) read at the loop rate, %g Hz (one sync read "
                      "takes %.2f ms)", lb.name, len(lb.ids), rate, lb.read_s * 1e3)
 
-    def start(self, buses: Mapping[str, Any], *, threaded: bool,
-              deadline: Callable[[], float] | None, realtime_priority: int | None = None) -> None:
-        """A worker per leader bus, reading from now on (``threaded=False``: read only when
+    def launch(self, setup: WorkerSetup) -> None:
+        """Fork the worker processes of the leader buses that take one (the follower's
+        rule, :meth:`WorkerSetup.takes_process`) and wait until each has its port open;
+        before the loop's schedule starts, so their start-up makes no tick late. StartupError
+        when one does not come up."""
+        priority = worker_priority(setup.clock)
+        launched: list[LeaderProcessWorker] = []
+        for lb in self.buses:
+            if not setup.takes_process(lb.name):
+                continue
+            spec = setup.specs[lb.name]
+            models = {e.id: str(u.model.name) for e, u in zip(lb.entries, lb.units)}
+            worker = LeaderProcessWorker(lb.name, replace(spec, models=models), lb.ids, period=self.period,
+                                         on_read=lambda pos, at, lb=lb: self.on_read(lb, pos, at),
+                                         realtime_priority=priority, forkserver=setup.forkserver)
+            lb.worker = worker
+            worker.launch()
+            launched.append(worker)
+        for worker in launched:
+            try:
+                worker.wait_ready()
+            except BaseException as exc:
+                raise StartupError(f"leader bus {worker.name!r}: worker process: {exc}") from exc
+        self._processes = tuple(launched)
+
+    def start(self, buses: Mapping[str, Any], *, threaded: bool, deadline: Callable[[], float] | None,
+              schedule: tuple[float, float] | None = None, realtime_priority: int | None = None) -> None:
+        """Every leader bus reading from now on, timed to the loop's deadlines: ``deadline``
+        gives the next one to a thread worker, ``schedule`` (start, period) lets a worker
+        process work them out (``threaded=False``: a thread worker reads only when
         :meth:`service` is called, once a tick)."""
         for lb in self.buses:
+            if isinstance(lb.worker, LeaderProcessWorker):
+                if schedule is None:
+                    raise ValueError("a leader worker process needs the loop's schedule")
+                lb.worker.begin(*schedule)
+                continue
             worker = LeaderWorker(lb.name, ReadOnlyBus(buses[lb.name]), lb.ids, period=self.period,
                                   on_read=lambda pos, at, lb=lb: self.on_read(lb, pos, at),
                                   clock=self.clock, deadline=deadline if threaded else None,
@@ -166,9 +205,15 @@ class LeaderInput:
             if threaded:
                 worker.start()
 
+    def poll(self) -> None:
+        """The readings the leader worker processes sent since the last tick, into the inbox
+        (the loop thread, at the start of a tick, before it takes targets)."""
+        for worker in self._processes:
+            worker.poll()
+
     def service(self) -> None:
         for lb in self.buses:
-            if lb.worker is not None:
+            if isinstance(lb.worker, LeaderWorker):
                 lb.worker.service()
 
     def stop(self) -> None:
@@ -176,7 +221,7 @@ class LeaderInput:
             if lb.worker is not None:
                 lb.worker.stop()
 
-    # -- readings -> targets (the leader bus's worker thread) ----------------------------------
+    # -- readings -> targets (a leader worker thread, or the loop thread for a process) ------
     def on_read(self, lb: LeaderBus, positions: Mapping[int, int], at: float) -> None:
         targets: dict[str, float] = {}
         clamped: list[str] = []

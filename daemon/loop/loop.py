@@ -52,7 +52,7 @@ from .startup import StartupError, hold_with_torque
 from .startup import present_angles as read_present_angles
 from ..motion.shaper import TargetShaper
 from .targets import InboxSnapshot, TargetInbox
-from ..workers.factory import Worker, WorkerSetup, WorkerStartError, start_workers
+from ..workers.factory import Worker, WorkerSetup, WorkerStartError, start_workers, worker_priority
 from ..motion.wrap import Periods
 
 __all__ = ["INPUT_PASS_SHARE", "ControlLoop", "StartupError", "inputs_in_loop"]
@@ -211,6 +211,7 @@ class ControlLoop:
         except WorkerStartError as exc:
             raise StartupError(str(exc)) from exc
         self._process_workers = tuple(w for w in self.workers.values() if isinstance(w, ProcessBusWorker))
+        self.leaders.launch(setup)           # their processes up before the schedule starts
         self.protection = Protection.of(self)
         prepare = getattr(self.clock, "prepare_thread", None)
         if prepare is not None:
@@ -219,9 +220,9 @@ class ControlLoop:
         self.scheduler = Scheduler(self.period, self.clock, start=self.clock.monotonic())
         self._rate_t0 = self.scheduler.next_deadline
         sched = self.scheduler
-        priority = getattr(self.clock, "realtime_priority", None)
         self.leaders.start(self.buses, threaded=self.threaded, deadline=lambda: sched.next_deadline,
-                           realtime_priority=None if priority is None else max(1, priority - 1))
+                           schedule=(sched.next_deadline, self.period),
+                           realtime_priority=worker_priority(self.clock))
         self._started = True
         log.info("control loop started: %d joints on %d bus(es) at %g Hz",
                  self.n, len(self.plans), self.config.daemon.rate_hz)
@@ -394,8 +395,12 @@ class ControlLoop:
         T = sched.wait()
         now = sched.now
         self._run_commands()
-        if not self.threaded and self.leaders:
-            self.leaders.service()
+        if self.leaders:
+            # leader readings from worker processes (or, unthreaded, read now) enter the
+            # inbox before this tick takes its targets
+            self.leaders.poll()
+            if not self.threaded:
+                self.leaders.service()
         self.limits.close_in(T, self.target)
         self._take_targets(now)
         x, xd = self._shape(now)

@@ -175,7 +175,7 @@ class Daemon:
     def _uses_processes(self) -> bool:
         cfg = self.config
         return self._given_buses is None and any(
-            uses_process(b, cfg.daemon.rate_hz) for b in cfg.buses if cfg.joints_on(b.name))
+            uses_process(b, cfg.daemon.rate_hz) for b in cfg.buses if cfg.in_use(b.name))
 
     def _bus_specs(self) -> dict[str, BusSpec]:
         """How worker processes reopen the buses this daemon opened (none for buses handed
@@ -186,7 +186,7 @@ class Daemon:
         claim = PortClaim(role="daemon", owner_pid=os.getpid())
         return {b.name: BusSpec(b.protocol, b.port, b.baudrate,
                                 options={"port_claim": claim, **self._bus_options})
-                for b in self.config.buses if b.name in self.buses and not b.is_leader}
+                for b in self.config.buses if b.name in self.buses}
 
     def _open_buses(self) -> dict[str, Any]:
         if self._given_buses is not None:
@@ -203,9 +203,9 @@ class Daemon:
                 servos = self.config.leaders_on(bus.name) or self.config.joints_on(bus.name)
                 models = {j.id: j.model for j in servos if j.model}
                 # The lock is held here for the daemon's life. TIOCEXCL is left to a bus
-                # worker process, which opens its own connection after this one (a leader
-                # bus is always read by a thread of the daemon).
-                process = not bus.is_leader and uses_process(bus, self.config.daemon.rate_hz)
+                # worker process (a follower's or a leader's), which opens its own
+                # connection after this one.
+                process = uses_process(bus, self.config.daemon.rate_hz)
                 claim = PortClaim(role="daemon", tty_exclusive=not process)
                 opened[bus.name] = open_bus(bus.protocol, bus.port, bus.baudrate, models=models,
                                             **{"port_claim": claim, **self._bus_options})

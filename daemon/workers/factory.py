@@ -6,7 +6,9 @@ that the daemon can reopen from a :class:`~.bus_process.BusSpec` gets a
 :class:`~.bus_process.ProcessBusWorker`, forked by the daemon's fork server when there is
 one; every other bus (objects handed in, a mock, a loop serviced inside its tick) gets a
 :class:`~.bus_worker.BusWorker` thread. The workers run one real-time step below the loop
-(where permitted): the loop's deadline first, then the writes it posted.
+(where permitted): the loop's deadline first, then the writes it posted. A leader bus takes
+a process by the same rule (:meth:`WorkerSetup.takes_process`; its worker is built by
+daemon/loop/leaders.py).
 """
 from __future__ import annotations
 
@@ -41,6 +43,11 @@ def _below(priority: int | None) -> int | None:
     return None if priority is None else max(1, priority - 1)
 
 
+def worker_priority(clock: Clock) -> int | None:
+    """The real-time priority of every bus worker: one step below the loop's (None: none)."""
+    return _below(getattr(clock, "realtime_priority", None))
+
+
 @dataclass(frozen=True)
 class WorkerSetup:
     """What every worker of one loop shares. ``threaded=False``: thread workers are not
@@ -54,22 +61,27 @@ class WorkerSetup:
     specs: Mapping[str, BusSpec]
     forkserver: ForkServer | None
 
+    def takes_process(self, bus: str) -> bool:
+        """Whether ``bus`` (a follower's or a leader's) gets a worker process: its ``worker``
+        setting says so, and the daemon can reopen it (a spec) on a real clock."""
+        return (self.threaded and bus in self.specs
+                and uses_process(self.config.bus(bus), self.config.daemon.rate_hz))
+
 
 def build_worker(setup: WorkerSetup, plan: BusPlan, bus: Any, model_of: Callable[[int], str]) -> Worker:
     """The worker for ``plan``'s bus (``bus``: the loop's open connection to it;
     ``model_of``: joint index -> model name, for a process that opens its own)."""
     bus_cfg = setup.config.bus(plan.name)
-    spec = setup.specs.get(plan.name)
-    priority = _below(getattr(setup.clock, "realtime_priority", None))
+    priority = worker_priority(setup.clock)
     # Joints the daemon protects from heat have their temperature read at least at 2 Hz, and
     # their load and velocity (is the horn held?) in every feedback read.
     hot = tuple(sid for k, sid in zip(plan.joints, plan.ids) if setup.config.joints[int(k)].protected)
     feedback = bus_cfg.feedback
     if hot:
         feedback = (*feedback, *(f for f in ("velocity", "load") if f not in feedback))
-    if setup.threaded and spec is not None and uses_process(bus_cfg, setup.config.daemon.rate_hz):
+    if setup.takes_process(plan.name):
         models = {sid: model_of(int(k)) for k, sid in zip(plan.joints, plan.ids)}
-        return ProcessBusWorker(plan.name, replace(spec, models=models), plan.ids,
+        return ProcessBusWorker(plan.name, replace(setup.specs[plan.name], models=models), plan.ids,
                                 feedback_hz=bus_cfg.feedback_hz, period=setup.period,
                                 realtime_priority=priority, forkserver=setup.forkserver,
                                 feedback=feedback, temperature_ids=hot)

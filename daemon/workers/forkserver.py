@@ -19,7 +19,7 @@ How the server comes to be depends on the daemon at that moment:
 
 Over one SOCK_SEQPACKET socketpair, pickled tuples (the daemon is the only peer):
 
-* daemon -> server: ``("fork", setup)`` with the worker's three channel ends attached
+* daemon -> server: ``("fork", setup)`` with the worker's channel ends attached (up to three)
   (SCM_RIGHTS), ``("kill", pid)``; ``setup["entry"]`` names the function the worker runs
   (``"module:function"``, called with the descriptors and ``setup``) and ``setup["prepare"]``
   what the server runs before the fork (its imports then shared), so this module knows
@@ -414,8 +414,8 @@ class _Server:
                 os.close(fd)
 
     def fork(self, setup: Mapping[str, Any], fds: list[int]) -> None:
-        if len(fds) != 3:
-            self.send(("failed", f"a worker needs 3 channel descriptors, got {len(fds)}"))
+        if not 1 <= len(fds) <= 3:
+            self.send(("failed", f"a worker needs 1 to 3 channel descriptors, got {len(fds)}"))
             return
         try:
             entry = _entry_point(str(setup.get("entry", "")))

@@ -133,6 +133,7 @@ class LeaderWorker:
         self.present_at = np.full(n, math.nan)
         self.up = True
         self.rate = 0.0                      # reads per second, over about the last second
+        self.last_read_s = math.nan          # the last read's duration (NaN: it failed)
         self._rate_t0 = math.nan
         self._rate_n = 0
         self._absent: set[int] = set()       # servos that did not answer the last read
@@ -160,10 +161,14 @@ class LeaderWorker:
         if self.realtime_priority is not None:
             set_thread_realtime(self.realtime_priority)
         while not self._stop.is_set():
-            wait = self.next_start() - self.clock()
-            if wait > 0 and self._stop.wait(wait):
+            if self._pause(self.next_start() - self.clock()):
                 break
             self.cycle()
+
+    def _pause(self, seconds: float) -> bool:
+        """Wait ``seconds`` (none when not positive); True when told to stop meanwhile.
+        The worker process's form also serves its control channel here."""
+        return self._stop.wait(seconds) if seconds > 0 else self._stop.is_set()
 
     def next_start(self) -> float:
         """When the next read should begin: early enough to be done :data:`READ_LEAD`
@@ -192,12 +197,14 @@ class LeaderWorker:
         except BusError as exc:
             # nobody answered: whoever answers next gets torque off first
             self._absent = set(self.ids)
+            self.last_read_s = math.nan
             self._failed("read", exc)
             self.on_read({}, self.clock())
             return
         now = self.clock()
-        self.allowance.record(now - start)
-        self.read_time.record(now - start)
+        self.last_read_s = now - start
+        self.allowance.record(self.last_read_s)
+        self.read_time.record(self.last_read_s)
         self.counters.reads += 1
         self._count_rate(now)
         self._ok()

@@ -1,0 +1,393 @@
+"""A leader bus's worker in a process of its own, so its reads never hold the loop's GIL.
+
+The thread form (:class:`~.leader.LeaderWorker` on a thread of the daemon) runs the driver's
+Python for every sync read under the interpreter lock the control loop needs, at the very
+moment it is timed for: just before the loop's deadline. At 500 Hz the read and the tick
+then slow each other down and a reading that misses its tick waits a whole period
+(bench/README.md, "Leader-arm teleoperation"). :class:`LeaderProcessWorker` runs the same
+``LeaderWorker`` in a child forked by the daemon's fork server (daemon/workers/forkserver.py),
+which opens its own connection to the port and holds only a
+:class:`~.leader.ReadOnlyBus` of it: the child cannot write a goal any more than the
+thread can.
+
+The child times its reads to the loop's deadlines from the schedule it is given once the
+loop's scheduler exists (its start and period: deadline k is ``start + k * period`` on
+CLOCK_MONOTONIC, which both processes share). Two socketpairs:
+
+* reports, child -> loop (SOCK_SEQPACKET): one fixed-size record after every read cycle
+  (the positions that answered, the read's time and duration, counters, port up, read rate).
+  The *loop thread* drains them at the start of each tick, before it takes targets, with
+  non-blocking ``recv`` calls (:meth:`LeaderProcessWorker.poll`): each reading goes through
+  ``on_read`` into the inbox in the tick it arrived, and no daemon thread wakes for it;
+* control, both ways (pickled tuples, rare): daemon -> child the schedule and stop; child ->
+  daemon ready or failed at start and the last error when it changes. A thread of the
+  daemon waits on it, blocked in ``recv`` nearly always; it is also what sees the child end.
+
+A child that ends unasked is logged and shown (the bus down, its exit code as the last
+error); it sends no more readings, so its joints go stale and hold like any silent input.
+Like the follower's worker processes, the child ignores the stop signals sent to the whole
+service and ends when told or when the daemon's end of the control channel closes.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import gc
+import logging
+import math
+import select
+import signal
+import socket
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from ..base.latency import LatencyStats
+from .forkserver import ForkServer, WorkerProcess, close_inherited
+from .leader import LeaderCounters, LeaderWorker, OnRead, ReadOnlyBus
+from .process import READY_TIMEOUT, BusSpec, _own_logging, _pack_error, unpack_error, worker_fork_server
+
+log = logging.getLogger(__name__)
+
+#: LeaderCounters fields a report carries (last_error travels as text on the control channel).
+COUNTERS = ("reads", "read_errors", "missing_replies", "torque_offs", "port_gone")
+
+
+def report_dtype(n: int) -> np.dtype:
+    """One report: positions and which answered, then at, duration, up, rate."""
+    return np.dtype([("positions", "<i8", (n,)), ("answered", "u1", (n,)),
+                     ("counters", "<i8", (len(COUNTERS),)), ("scalars", "<f8", (4,))])
+
+
+class LeaderReport:
+    """A preallocated report with views on its fields (no allocation per read)."""
+
+    def __init__(self, n: int) -> None:
+        self.array = np.zeros(1, dtype=report_dtype(n))
+        self.raw = self.array.view(np.uint8)
+        a = self.array
+        self.positions = a["positions"][0]
+        self.answered = a["answered"][0]
+        self.counters = a["counters"][0]
+        self.scalars = a["scalars"][0]
+
+
+# -- the daemon's side ---------------------------------------------------------------------
+class LeaderProcessWorker:
+    """A leader bus read by a child process (see the module docstring). The attributes
+    status shows (``counters``, ``up``, ``rate``, ``read_time``, ``present``/``present_at``)
+    are those of :class:`~.leader.LeaderWorker`, kept current from the child's reports."""
+
+    def __init__(self, name: str, spec: BusSpec, ids: Sequence[int], *, period: float, on_read: OnRead,
+                 realtime_priority: int | None = None, forkserver: ForkServer | None = None,
+                 log_level: int | None = None) -> None:
+        self.name = name
+        self.spec = spec
+        self.ids = tuple(int(i) for i in ids)
+        n = len(self.ids)
+        self.period = float(period)
+        self.on_read = on_read
+        self.realtime_priority = realtime_priority
+        self.log_level = logging.getLogger("servoflow").getEffectiveLevel() if log_level is None else log_level
+        self.counters = LeaderCounters()
+        self.read_time = LatencyStats()
+        self.present = np.zeros(n, dtype=np.int64)
+        self.present_at = np.full(n, math.nan)
+        self.up = True
+        self.rate = 0.0
+        self.reports = 0
+        # None: the worker starts a fork server of its own and ends it with itself
+        self.forkserver = forkserver
+        self._own_server = forkserver is None
+        self.proc: WorkerProcess | None = None
+        self._ctl: Connection | None = None
+        self._reports: socket.socket | None = None
+        self._report = LeaderReport(n)
+        self._send_lock = threading.Lock()
+        self._ready: concurrent.futures.Future[None] = concurrent.futures.Future()
+        self._receiver: threading.Thread | None = None
+        self._stopped = False
+
+    # -- lifecycle --------------------------------------------------------------------
+    def launch(self) -> None:
+        """Have the fork server fork the child (returns once it exists; :meth:`wait_ready`)."""
+        ctl_parent, ctl_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        rep_parent, rep_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        setup = {
+            "name": self.name, "protocol": self.spec.protocol, "port": self.spec.port,
+            "baudrate": self.spec.baudrate, "models": dict(self.spec.models),
+            "options": dict(self.spec.options), "ids": self.ids, "period": self.period,
+            "realtime_priority": self.realtime_priority, "log_level": self.log_level,
+            "entry": f"{__name__}:child_main", "prepare": "servoflow.daemon.workers.process:import_driver",
+        }
+        if self.forkserver is None:
+            self.forkserver = worker_fork_server(log_level=self.log_level)
+        try:
+            self.proc = self.forkserver.fork_worker(setup, (ctl_child.fileno(), rep_child.fileno()))
+        except BaseException:
+            for end in (ctl_parent, rep_parent):
+                end.close()
+            self._close_own_server()
+            raise
+        finally:
+            for end in (ctl_child, rep_child):
+                end.close()
+        rep_parent.setblocking(False)
+        self._reports = rep_parent
+        self._ctl = Connection(ctl_parent.detach())
+        self._receiver = threading.Thread(target=self._receive, name=f"servoflow-leader-{self.name}-rx",
+                                          daemon=True)
+        self._receiver.start()
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT) -> None:
+        """Block until the child has opened its port; raises (and stops it) when it cannot."""
+        try:
+            self._ready.result(timeout)
+        except concurrent.futures.TimeoutError:
+            self.stop()
+            raise RuntimeError(f"leader bus {self.name}: worker process did not start within "
+                               f"{timeout:g} s") from None
+        except BaseException:
+            self.stop()
+            raise
+
+    def begin(self, start: float, period: float) -> None:
+        """Start reading, each read timed to end before a deadline ``start + k * period``."""
+        self._send(("schedule", float(start), float(period)))
+
+    def stop(self, timeout: float = 1.0) -> None:
+        """Stop the child (it closes its port) and wait for it; killed when it does not end."""
+        if self._stopped:
+            return
+        self._stopped = True
+        with contextlib.suppress(OSError, ValueError, AssertionError):
+            self._send(("stop",))
+        if self.proc is not None and self.proc.wait(timeout + 1.0) is None:
+            log.warning("leader bus %s: worker process still busy after %.1f s; killing it",
+                        self.name, timeout + 1.0)
+            self.proc.kill()
+        if self._ctl is not None:
+            with contextlib.suppress(OSError):
+                self._ctl.close()
+        if self._receiver is not None:
+            self._receiver.join(1.0)
+        if self._reports is not None:
+            with contextlib.suppress(OSError):
+                self._reports.close()
+            self._reports = None
+        self._close_own_server()
+
+    def _close_own_server(self) -> None:
+        if self._own_server and self.forkserver is not None:
+            self.forkserver.close()
+
+    @property
+    def alive(self) -> bool:
+        return (self.proc is not None and self.proc.poll() is None and self._receiver is not None
+                and self._receiver.is_alive())
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def _send(self, msg: tuple[Any, ...]) -> None:
+        assert self._ctl is not None
+        with self._send_lock:
+            self._ctl.send(msg)
+
+    # -- what the child reports ----------------------------------------------------------
+    def poll(self) -> None:
+        """Every report queued since the last call, in order, each reading handed to
+        ``on_read`` (the loop thread, at the start of a tick)."""
+        sock = self._reports
+        if sock is None:
+            return
+        rec = self._report
+        while True:
+            try:
+                size = sock.recv_into(rec.raw)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                size = 0
+            if size == 0:        # the child's end closed: nothing more will come
+                self._reports = None
+                with contextlib.suppress(OSError):
+                    sock.close()
+                return
+            self._apply(rec)
+
+    def _apply(self, rec: LeaderReport) -> None:
+        self.reports += 1
+        c = self.counters
+        for i, name in enumerate(COUNTERS):
+            setattr(c, name, int(rec.counters[i]))
+        at, duration, up, rate = (float(v) for v in rec.scalars)
+        self.up = up > 0.0
+        self.rate = rate
+        if duration == duration:
+            self.read_time.record(duration)
+        positions: dict[int, int] = {}
+        for k in np.flatnonzero(rec.answered):
+            value = int(rec.positions[k])
+            positions[self.ids[k]] = value
+            self.present[k] = value
+            self.present_at[k] = at
+        self.on_read(positions, at)
+
+    def _receive(self) -> None:
+        ctl = self._ctl
+        assert ctl is not None
+        try:
+            while True:
+                try:
+                    msg = ctl.recv()
+                except (EOFError, OSError, TypeError):   # TypeError: closed by stop()
+                    break
+                try:
+                    self._on_message(msg)
+                except Exception:   # a malformed message must not end the channel
+                    log.exception("leader bus %s: bad message from the worker process", self.name)
+        finally:
+            if not self._stopped:
+                code = self.proc.poll() if self.proc is not None else None
+                log.error("leader bus %s: worker process ended (exit code %s); its joints go "
+                          "stale and hold", self.name, "?" if code is None else code)
+                self.up = False
+                self.counters.last_error = f"worker process ended (exit code {'?' if code is None else code})"
+            if not self._ready.done():
+                self._ready.set_exception(RuntimeError(f"leader bus {self.name}: worker process ended"))
+
+    def _on_message(self, msg: tuple[Any, ...]) -> None:
+        kind = msg[0]
+        if kind == "text":
+            self.counters.last_error = str(msg[1])
+        elif kind == "ready":
+            if not self._ready.done():
+                self._ready.set_result(None)
+        elif kind == "failed" and not self._ready.done():
+            self._ready.set_exception(unpack_error(msg[1]))
+
+
+# -- the child's side --------------------------------------------------------------------------
+class _ChildLeaderWorker(LeaderWorker):
+    """The unchanged read cycle, on the child's main thread: it waits on its control
+    channel between reads and reports every cycle to the daemon."""
+
+    def __init__(self, ctl: Connection, reports: socket.socket, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, on_read=self._report, **kwargs)
+        self.ctl = ctl
+        self.reports = reports
+        self.record = LeaderReport(len(self.ids))
+        self.start_at = math.nan       # the loop's schedule, once given
+        self._text = ""
+
+    def schedule_deadline(self) -> float:
+        """The first of the loop's deadlines not yet passed."""
+        k = max(0.0, math.ceil((self.clock() - self.start_at) / self.period))
+        return self.start_at + k * self.period
+
+    def wait_for_schedule(self) -> bool:
+        """Block until the daemon sends the loop's schedule; False when told to stop first."""
+        while self.start_at != self.start_at:
+            if self._pause(math.inf):
+                return False
+        return True
+
+    def _pause(self, seconds: float) -> bool:
+        end = self.clock() + max(seconds, 0.0)      # math.inf: until a message comes
+        while True:
+            left = end - self.clock()
+            timeout = None if left == math.inf else max(left, 0.0)
+            try:
+                ready, _, _ = select.select((self.ctl,), (), (), timeout)
+            except InterruptedError:
+                ready = []
+            if ready and self._on_control():
+                return True
+            if self._stop.is_set():
+                return True
+            if not ready or timeout is None or timeout == 0.0:
+                return False
+
+    def _on_control(self) -> bool:
+        """Handle the queued control messages; True on a stop (or the daemon gone)."""
+        while True:
+            try:
+                if not self.ctl.poll(0):
+                    return False
+                msg = self.ctl.recv()
+            except (EOFError, OSError):
+                self._stop.set()
+                return True
+            if msg[0] == "stop":
+                self._stop.set()
+                return True
+            if msg[0] == "schedule":
+                self.start_at, self.period = float(msg[1]), float(msg[2])
+                self.deadline = self.schedule_deadline
+
+    def _report(self, positions: Mapping[int, int], at: float) -> None:
+        rec = self.record
+        for k, servo_id in enumerate(self.ids):
+            value = positions.get(servo_id)
+            rec.answered[k] = value is not None
+            rec.positions[k] = 0 if value is None else value
+        c = self.counters
+        for i, name in enumerate(COUNTERS):
+            rec.counters[i] = getattr(c, name)
+        rec.scalars[:] = (at, self.last_read_s, 1.0 if self.up else 0.0, self.rate)
+        try:
+            self.reports.send(rec.raw)
+        except (BlockingIOError, InterruptedError):
+            pass        # the loop is not taking them (stalled): a later reading follows
+        except OSError:
+            self._stop.set()
+        if c.last_error != self._text:
+            self._text = c.last_error
+            with contextlib.suppress(OSError, ValueError):
+                self.ctl.send(("text", self._text))
+
+
+def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
+    """The child's life, from the fork server's fork (see LeaderProcessWorker.launch);
+    returns its exit code."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    with contextlib.suppress(ValueError):
+        signal.set_wakeup_fd(-1)
+    close_inherited(keep)
+    _own_logging(f"{cfg['name']} (leader)", cfg["log_level"])
+    ctl_fd, rep_fd = keep
+    ctl = Connection(ctl_fd)
+    reports = socket.socket(fileno=rep_fd)
+    reports.setblocking(False)
+    bus: Any = None
+    try:
+        from servoflow.drivers.bus import open_bus
+
+        bus = open_bus(cfg["protocol"], cfg["port"], cfg["baudrate"], models=cfg["models"], **cfg["options"])
+        worker = _ChildLeaderWorker(ctl, reports, cfg["name"], ReadOnlyBus(bus), cfg["ids"],
+                                    period=cfg["period"], clock=time.monotonic,
+                                    realtime_priority=cfg["realtime_priority"])
+    except Exception as exc:
+        with contextlib.suppress(OSError, ValueError):
+            ctl.send(("failed", _pack_error(exc)))
+        if bus is not None:
+            with contextlib.suppress(Exception):
+                bus.close()
+        return 1
+    try:
+        ctl.send(("ready",))
+        gc.collect()
+        gc.freeze()    # the set-up's objects are never garbage: keep collections short
+        if worker.wait_for_schedule():
+            worker._run()
+    finally:
+        with contextlib.suppress(Exception):
+            bus.close()
+    return 0
