@@ -10,6 +10,8 @@ the process alone: its death, and its port after a stop.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import time
 from collections import deque
@@ -23,6 +25,9 @@ from servoflow.config.loader import load_config
 from servoflow.daemon.service.control_socket import request
 from servoflow.daemon.service.runtime import Daemon
 from servoflow.daemon.workers.leader_process import LeaderProcessWorker
+from servoflow.daemon.workers.process import BusSpec
+from servoflow.drivers.bus import open_bus
+from servoflow.drivers.protocols.portlock import PortInUse
 from servoflow.drivers.sim.emulator import EmulatedBus, EmulatedRobot
 from servoflow.drivers.units import JointUnits
 from servoflow.drivers.wire import wire_dxl1, wire_dxl2
@@ -278,3 +283,56 @@ def test_the_leader_bus_is_only_ever_read_and_torqued_off(pair: Pair) -> None:
             kinds["torque off"] = kinds.get("torque off", 0) + 1
     assert kinds["read"] > 100 and kinds["torque off"] >= 2    # at start (and after a replug)
     assert all(s.registers["torque_enable"] == 0 for s in hand.servos)
+
+
+def test_a_killed_leader_worker_process_is_reported_its_joints_go_stale_and_the_follower_holds(
+        pair: Pair) -> None:
+    worker = pair.daemon.loop.leaders.buses[0].worker if pair.daemon.loop is not None else None
+    if not isinstance(worker, LeaderProcessWorker):
+        pytest.skip("a leader bus read by a thread of the daemon")
+    pair.move_leader("elbow", 20.0)
+    pair.wait_goal("elbow", 20.0)
+    assert worker.pid is not None
+    os.kill(worker.pid, signal.SIGKILL)
+    t0 = time.monotonic()
+    wait_for(lambda: not pair.leader_status("elbow")["online"], 5.0, lambda: "leader still online")
+    hand = next(b for b in pair.status()["buses"] if b["name"] == "hand")
+    assert not hand["up"] and "worker process ended" in hand["last_error"]
+    assert not worker.alive
+    pair.move_leader("elbow", -20.0)                      # nobody reads it any more
+    time.sleep(STALE * 2)
+    assert pair.goal("elbow") == pytest.approx(20.0, abs=0.5)    # held
+    assert pair.state("elbow")["leader"] is None
+    assert all(abs(g - 20.0) <= 0.5 for _t, g in pair.goals_written("elbow", since=t0))
+
+
+def test_a_stopped_leader_worker_process_ends_and_releases_its_port(tmp_path: Path) -> None:
+    path = tmp_path / "pair.toml"
+    path.write_text(ROBOT.format(rate=RATE, stale=STALE, tmp=tmp_path, cap=CAP, leader_worker="process"))
+    config = load_config(path)
+    emulator = EmulatedRobot(config).start()
+    try:
+        hand = config.bus("hand")
+        ids = tuple(e.id for e in config.leaders_on("hand"))
+        reads: list[tuple[float, dict[int, int]]] = []
+        worker = LeaderProcessWorker("hand", BusSpec(hand.protocol, hand.port, hand.baudrate,
+                                                     models={i: "STS3215" for i in ids}),
+                                     ids, period=1.0 / RATE, on_read=lambda pos, at: reads.append((at, dict(pos))))
+        worker.launch()
+        try:
+            worker.wait_ready()
+            worker.begin(time.monotonic(), 1.0 / RATE)
+            wait_for(lambda: worker.poll() or len(reads) > 20, 5.0, lambda: f"{len(reads)} readings")
+            with pytest.raises(PortInUse):      # the child holds it while it runs
+                open_bus(hand.protocol, hand.port, hand.baudrate)
+        finally:
+            worker.stop()
+        assert worker.proc is not None and worker.proc.poll() == 0      # ended of its own accord
+        servos = emulator.buses["hand"]
+        assert reads[-1][1] == {s.id: s.registers["present_position"] for s in servos.servos if s.id in ids}
+        assert worker.counters.reads >= 20 and worker.up and worker.read_time.count >= 20
+        # nobody holds the port now: an exclusive open (lock and TIOCEXCL) succeeds
+        bus = open_bus(hand.protocol, hand.port, hand.baudrate)
+        bus.close()
+    finally:
+        emulator.stop()
