@@ -27,11 +27,17 @@ Measured per run:
 * tracking RMS (deg) of the commanded angle against the hand's own (detent-free) trajectory,
   and the designed lag: the RMS of the same chain (prefilter and follower) run offline on the
   detent-free trajectory at the loop rate.
+* for servoflow, the share of leader readings that waited more than half a period for the
+  tick that took them: reads timed for a tick that ended too late for it.
+
+The leader bus's worker is a thread of the daemon or a process of its own as its ``worker``
+setting says (``--leader-worker``; ``auto``, the default: a process from 400 Hz).
 
 Goals: latency p99 <= 2 loop periods + the leader read's wire time; peak jerk at least 10x
 lower than the plain loop's; tracking RMS <= the plain loop's + the designed lag.
 
     .venv/bin/python bench/teleop.py [--seconds 8] [--rates 250,500] [--smoothing S]
+                                     [--leader-worker auto|thread|process]
 
 ``--offline`` runs no emulator: it prints the table the default ``smoothing`` was chosen by,
 each prefilter form and time constant on this trajectory and its detents, simulated (reads
@@ -60,11 +66,12 @@ without_blas_threads()
 import numpy as np  # noqa: E402
 
 from servoflow.config.loader import parse_config  # noqa: E402
-from servoflow.config.settings import LEADER_SMOOTHING_S  # noqa: E402
+from servoflow.config.settings import LEADER_SMOOTHING_S, PROCESS_WORKER_HZ  # noqa: E402
 from servoflow.daemon.base.clock import set_thread_realtime  # noqa: E402
 from servoflow.daemon.loop.leader_filter import LeaderFilter  # noqa: E402
 from servoflow.daemon.motion.follower import SecondOrderFollower  # noqa: E402
 from servoflow.daemon.service.runtime import Daemon  # noqa: E402
+from servoflow.daemon.workers.leader_process import LeaderProcessWorker  # noqa: E402
 from servoflow.drivers.bus import open_bus  # noqa: E402
 from servoflow.drivers.control_table import get_model  # noqa: E402
 from servoflow.drivers.sim.emulator.hand import default_socket  # noqa: E402
@@ -247,6 +254,7 @@ class Result:
     jerk: float
     rms: float
     lag_rms: float
+    late: float = math.nan      # share of leader readings that waited over half a period for a tick
 
 
 def tracking(t: np.ndarray, commanded: np.ndarray, t0: float) -> float:
@@ -296,7 +304,17 @@ def latencies(steps: list[tuple[float, int, float]], reads: list[tuple[float, di
     return np.array(out).reshape(-1, 2)
 
 
-def config_text(tmp: Path, rate: float, smoothing: float) -> str:
+def late_share(reads: list[tuple[float, dict[int, int]]], ticks: np.ndarray, period: float) -> float:
+    """The share of readings whose first tick after them came more than half a period later:
+    they were read too late for the tick they were timed for."""
+    at = np.array([r[0] for r in reads])
+    i = np.searchsorted(ticks, at)
+    ok = i < len(ticks)
+    waits = ticks[i[ok]] - at[ok]
+    return float(np.mean(waits > period / 2)) if len(waits) else math.nan
+
+
+def config_text(tmp: Path, rate: float, smoothing: float, leader_worker: str = "auto") -> str:
     joints = "".join(f"""
 [[joint]]
 name = "j{k}"
@@ -335,13 +353,15 @@ protocol = "feetech-sts"
 port = "{tmp}/hand"
 baudrate = {BAUD}
 role = "leader"
+worker = "{leader_worker}"
 {joints}"""
 
 
-def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us: int) -> Result:
+def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us: int,
+                  leader_worker: str = "auto") -> Result:
     with tempfile.TemporaryDirectory(prefix="sf-teleop-") as d:
         tmp = Path(d)
-        text = config_text(tmp, rate, smoothing)
+        text = config_text(tmp, rate, smoothing, leader_worker)
         with rig(tmp, text, return_delay_us) as h:
             config = parse_config(text, "teleop.toml")
             daemon = Daemon(config, bus_options={"margin_s": 0.05})
@@ -368,14 +388,16 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
                     loop.tick()
                 h.stop()
                 writes = worker.take_trace()
+                kind = "process" if isinstance(leaders.buses[0].worker, LeaderProcessWorker) else "thread"
             finally:
                 daemon.shutdown()
     t = np.array([x[0] for x in ticks])
     y = np.array([x[1] for x in ticks])
     keep = t > h.t0 + WARMUP_S
     lat = latencies(h.steps, reads, writes, write_wire_s())
-    return Result(f"servoflow {rate:g} Hz", 1.0 / rate, lat, peak_jerk(t[keep], y[keep]),
-                  tracking(t[keep], y[keep], h.t0), designed_lag(rate, seconds, smoothing))
+    return Result(f"servoflow {rate:g} Hz (leader {kind})", 1.0 / rate, lat, peak_jerk(t[keep], y[keep]),
+                  tracking(t[keep], y[keep], h.t0), designed_lag(rate, seconds, smoothing),
+                  late_share([r for r in reads if r[0] > h.t0 + WARMUP_S], t, 1.0 / rate))
 
 
 def run_plain(seconds: float, return_delay_us: int) -> Result:
@@ -503,6 +525,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--return-delay", type=int, default=0, metavar="US",
                    help="every servo's Return Delay Time (us; default 0, as `servoflow setup "
                    "--return-delay 0` leaves a bus; the STS3215's factory value is 500)")
+    p.add_argument("--leader-worker", choices=("auto", "thread", "process"), default="auto",
+                   help="the leader bus's `worker` setting (default auto: a process from "
+                   f"{PROCESS_WORKER_HZ:g} Hz, as the config's)")
     p.add_argument("--offline", action="store_true",
                    help="no emulator: the prefilter forms and time constants on this trajectory, simulated")
     args = p.parse_args(argv)
@@ -511,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     load = os.getloadavg()
     plain = run_plain(args.seconds, args.return_delay)
-    rows = [run_servoflow(float(r), args.seconds, args.smoothing, args.return_delay)
+    rows = [run_servoflow(float(r), args.seconds, args.smoothing, args.return_delay, args.leader_worker)
             for r in args.rates.split(",")]
     print("| loop | latency p50 | latency p99 | goal p99 <= | peak jerk | jerk vs plain | tracking RMS | goal RMS <= |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
@@ -527,7 +552,9 @@ def main(argv: list[str] | None = None) -> int:
     for r in [plain, *rows]:
         seen, rest = r.latencies[:, 1], r.latencies[:, 0] - r.latencies[:, 1]
         print(f"  {r.label}: {np.percentile(seen, 50) * 1e3:.2f} / {np.percentile(seen, 99) * 1e3:.2f}; "
-              f"{np.percentile(rest, 50) * 1e3:.2f} / {np.percentile(rest, 99) * 1e3:.2f}")
+              f"{np.percentile(rest, 50) * 1e3:.2f} / {np.percentile(rest, 99) * 1e3:.2f}"
+              + (f"; readings that waited over half a period for their tick: {r.late * 100:.1f} %"
+                 if r is not plain else ""))
     smoothing = (f"leader smoothing {args.smoothing:g} s (critically damped prefilter)" if args.smoothing > 0
                  else "no leader smoothing")
     print(f"\n{args.seconds:g} s per run, {N} leader + {N} follower STS3215 at {BAUD} bit/s, wire timing, "

@@ -72,10 +72,11 @@ class ReadOnlyBus:
 
 
 class ReadAllowance:
-    """How long to allow for one read: :data:`READ_QUANTILE` of the recent durations (the
+    """How long to allow for one read: ``quantile`` (percent) of the recent durations (the
     longest so far until READ_REFRESH reads are in); :attr:`known` once one read is in."""
 
-    def __init__(self) -> None:
+    def __init__(self, quantile: float = READ_QUANTILE) -> None:
+        self.quantile = float(quantile)
         self._window = np.full(READ_WINDOW, np.nan)
         self._n = 0
         self.seconds = math.nan
@@ -90,7 +91,7 @@ class ReadAllowance:
         if self._n < READ_REFRESH:
             self.seconds = duration if not self.seconds >= duration else self.seconds
         elif self._n % READ_REFRESH == 0:
-            self.seconds = float(np.nanpercentile(self._window, READ_QUANTILE))
+            self.seconds = float(np.nanpercentile(self._window, self.quantile))
 
 
 @dataclass
@@ -114,7 +115,7 @@ class LeaderWorker:
     def __init__(self, name: str, bus: ReadOnlyBus, ids: Sequence[int], *, period: float,
                  on_read: OnRead, clock: Callable[[], float] = time.monotonic,
                  deadline: Callable[[], float] | None = None,
-                 realtime_priority: int | None = None) -> None:
+                 realtime_priority: int | None = None, read_quantile: float = READ_QUANTILE) -> None:
         if not isinstance(bus, ReadOnlyBus):
             raise TypeError("a leader worker takes a ReadOnlyBus: it must never write a goal")
         self.name = name
@@ -128,7 +129,7 @@ class LeaderWorker:
         self.realtime_priority = realtime_priority
         self.counters = LeaderCounters()
         self.read_time = LatencyStats()
-        self.allowance = ReadAllowance()
+        self.allowance = ReadAllowance(read_quantile)
         self.present = np.zeros(n, dtype=np.int64)
         self.present_at = np.full(n, math.nan)
         self.up = True

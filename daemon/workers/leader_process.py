@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from ..base.clock import set_thread_timer_slack
 from ..base.latency import LatencyStats
 from .forkserver import ForkServer, WorkerProcess, close_inherited
 from .leader import LeaderCounters, LeaderWorker, OnRead, ReadOnlyBus
@@ -53,6 +54,12 @@ from .process import READY_TIMEOUT, BusSpec, _own_logging, _pack_error, unpack_e
 
 log = logging.getLogger(__name__)
 
+TIMER_SLACK_NS = 1000      # the child's, as the loop thread's (RealClock)
+# The time allowed for a read here: a higher percentile of the recent durations than the
+# thread's (READ_QUANTILE). The thread's early start slowed its read down by the interpreter
+# lock it then shared with the tick and the goal write; here only the CPU is shared, and
+# fewer readings miss their tick (bench/README.md, "Leader-arm teleoperation").
+PROCESS_READ_QUANTILE = 90.0
 #: LeaderCounters fields a report carries (last_error travels as text on the control channel).
 COUNTERS = ("reads", "read_errors", "missing_replies", "torque_offs", "port_gone")
 
@@ -279,7 +286,7 @@ class _ChildLeaderWorker(LeaderWorker):
     channel between reads and reports every cycle to the daemon."""
 
     def __init__(self, ctl: Connection, reports: socket.socket, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, on_read=self._report, **kwargs)
+        super().__init__(*args, on_read=self._report, read_quantile=PROCESS_READ_QUANTILE, **kwargs)
         self.ctl = ctl
         self.reports = reports
         self.record = LeaderReport(len(self.ids))
@@ -385,6 +392,9 @@ def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
         ctl.send(("ready",))
         gc.collect()
         gc.freeze()    # the set-up's objects are never garbage: keep collections short
+        # a read is timed to a fraction of a millisecond: the default 50 us of slack on
+        # every wake-up would be a good part of the margin
+        set_thread_timer_slack(TIMER_SLACK_NS)
         if worker.wait_for_schedule():
             worker._run()
     finally:
