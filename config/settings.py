@@ -267,7 +267,7 @@ SETTINGS: tuple[Setting, ...] = (
             check=_has_position, shown_type="array of `\"position\"`, `\"velocity\"`, `\"load\"`",
             shown_default='`["position", "velocity", "load"]`'),
     Setting("bus", "worker", "choice",
-            "where this bus's transactions run: a thread of the daemon, or a forked process of "
+            "where this bus's transactions (a leader bus's reads) run: a thread of the daemon, or a forked process of "
             "its own (no interpreter lock shared with the control loop, about 12 MB more "
             f"memory); `auto` takes a process from `rate_hz` {PROCESS_WORKER_HZ:g} up ({_THREADS})",
             "auto", choices=BUS_WORKERS),

@@ -2,7 +2,8 @@
 
 A leader bus (``role = "leader"``) carries servos a person moves by hand; their angles are
 targets for the follower's joints (:mod:`..loop.leaders`). Its worker is a thread of its own,
-like any bus's, but it has no goal mailbox and no write path: it only ever holds a
+or the same class run in a process of its own (:mod:`.leader_process`), like any bus's, but
+it has no goal mailbox and no write path: it only ever holds a
 :class:`ReadOnlyBus`, which lets it do two things, a sync read of present positions and
 torque off. A leader servo that was away (the port gone, the servo silent) gets torque off
 again the first time it answers, since a servo powered up anew may come back with torque on.
@@ -14,8 +15,9 @@ read's own duration. The time allowed for a read is the median of the recent one
 previous tick and the follower's goal write, which share the CPU and (the loop) the
 interpreter lock with this thread, so it comes out slower and ends after the deadline more
 often, and a reading that misses its tick waits a whole period (bench/README.md,
-"Leader-arm teleoperation", has the measurements). When one read takes longer than a
-period, the next starts as soon as it is done: the bus is read as fast as its wire allows.
+"Leader-arm teleoperation", has the measurements; the process form, which shares no
+interpreter lock, allows a higher percentile). When one read takes longer than a period,
+the next starts as soon as it is done: the bus is read as fast as its wire allows.
 """
 from __future__ import annotations
 
