@@ -295,7 +295,8 @@ class _ChildLeaderWorker(LeaderWorker):
 
     def schedule_deadline(self) -> float:
         """The first of the loop's deadlines not yet passed."""
-        k = max(0.0, math.ceil((self.clock() - self.start_at) / self.period))
+        # (less a hair: a clock reading exactly on a deadline must not round past it)
+        k = max(0, math.ceil((self.clock() - self.start_at) / self.period - 1e-9))
         return self.start_at + k * self.period
 
     def wait_for_schedule(self) -> bool:
