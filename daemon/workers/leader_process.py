@@ -50,7 +50,7 @@ from ..base.clock import set_thread_timer_slack
 from ..base.latency import LatencyStats
 from .forkserver import ForkServer, WorkerProcess, close_inherited
 from .leader import LeaderCounters, LeaderWorker, OnRead, ReadOnlyBus
-from .process import READY_TIMEOUT, BusSpec, _own_logging, _pack_error, unpack_error, worker_fork_server
+from .process import BusSpec, ChildHandle, _own_logging, _pack_error, unpack_error
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +84,7 @@ class LeaderReport:
 
 
 # -- the daemon's side ---------------------------------------------------------------------
-class LeaderProcessWorker:
+class LeaderProcessWorker(ChildHandle):
     """A leader bus read by a child process (see the module docstring). The attributes
     status shows (``counters``, ``up``, ``rate``, ``read_time``, ``present``/``present_at``)
     are those of :class:`~.leader.LeaderWorker`, kept current from the child's reports."""
@@ -93,6 +93,7 @@ class LeaderProcessWorker:
                  realtime_priority: int | None = None, forkserver: ForkServer | None = None,
                  log_level: int | None = None) -> None:
         self.name = name
+        self.what = f"leader bus {name}"
         self.spec = spec
         self.ids = tuple(int(i) for i in ids)
         n = len(self.ids)
@@ -122,8 +123,6 @@ class LeaderProcessWorker:
     # -- lifecycle --------------------------------------------------------------------
     def launch(self) -> None:
         """Have the fork server fork the child (returns once it exists; :meth:`wait_ready`)."""
-        ctl_parent, ctl_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-        rep_parent, rep_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         setup = {
             "name": self.name, "protocol": self.spec.protocol, "port": self.spec.port,
             "baudrate": self.spec.baudrate, "models": dict(self.spec.models),
@@ -131,36 +130,7 @@ class LeaderProcessWorker:
             "realtime_priority": self.realtime_priority, "log_level": self.log_level,
             "entry": f"{__name__}:child_main", "prepare": "servoflow.daemon.workers.process:import_driver",
         }
-        if self.forkserver is None:
-            self.forkserver = worker_fork_server(log_level=self.log_level)
-        try:
-            self.proc = self.forkserver.fork_worker(setup, (ctl_child.fileno(), rep_child.fileno()))
-        except BaseException:
-            for end in (ctl_parent, rep_parent):
-                end.close()
-            self._close_own_server()
-            raise
-        finally:
-            for end in (ctl_child, rep_child):
-                end.close()
-        rep_parent.setblocking(False)
-        self._reports = rep_parent
-        self._ctl = Connection(ctl_parent.detach())
-        self._receiver = threading.Thread(target=self._receive, name=f"servoflow-leader-{self.name}-rx",
-                                          daemon=True)
-        self._receiver.start()
-
-    def wait_ready(self, timeout: float = READY_TIMEOUT) -> None:
-        """Block until the child has opened its port; raises (and stops it) when it cannot."""
-        try:
-            self._ready.result(timeout)
-        except concurrent.futures.TimeoutError:
-            self.stop()
-            raise RuntimeError(f"leader bus {self.name}: worker process did not start within "
-                               f"{timeout:g} s") from None
-        except BaseException:
-            self.stop()
-            raise
+        (self._reports,) = self._fork(setup, 1, self.log_level, f"servoflow-leader-{self.name}-rx")
 
     def begin(self, start: float, period: float) -> None:
         """Start reading, each read timed to end before a deadline ``start + k * period``."""
@@ -188,24 +158,6 @@ class LeaderProcessWorker:
             self._reports = None
         self._close_own_server()
 
-    def _close_own_server(self) -> None:
-        if self._own_server and self.forkserver is not None:
-            self.forkserver.close()
-
-    @property
-    def alive(self) -> bool:
-        return (self.proc is not None and self.proc.poll() is None and self._receiver is not None
-                and self._receiver.is_alive())
-
-    @property
-    def pid(self) -> int | None:
-        return self.proc.pid if self.proc is not None else None
-
-    def _send(self, msg: tuple[Any, ...]) -> None:
-        assert self._ctl is not None
-        with self._send_lock:
-            self._ctl.send(msg)
-
     # -- what the child reports ----------------------------------------------------------
     def poll(self) -> None:
         """Every report queued since the last call, in order, each reading handed to
@@ -226,9 +178,9 @@ class LeaderProcessWorker:
                 with contextlib.suppress(OSError):
                     sock.close()
                 return
-            self._apply(rec)
+            self._take(rec)
 
-    def _apply(self, rec: LeaderReport) -> None:
+    def _take(self, rec: LeaderReport) -> None:
         self.reports += 1
         c = self.counters
         for i, name in enumerate(COUNTERS):
@@ -246,30 +198,12 @@ class LeaderProcessWorker:
             self.present_at[k] = at
         self.on_read(positions, at)
 
-    def _receive(self) -> None:
-        ctl = self._ctl
-        assert ctl is not None
-        try:
-            while True:
-                try:
-                    msg = ctl.recv()
-                except (EOFError, OSError, TypeError):   # TypeError: closed by stop()
-                    break
-                try:
-                    self._on_message(msg)
-                except Exception:   # a malformed message must not end the channel
-                    log.exception("leader bus %s: bad message from the worker process", self.name)
-        finally:
-            if not self._stopped:
-                code = self.proc.poll() if self.proc is not None else None
-                log.error("leader bus %s: worker process ended (exit code %s); its joints go "
-                          "stale and hold", self.name, "?" if code is None else code)
-                self.up = False
-                self.counters.last_error = f"worker process ended (exit code {'?' if code is None else code})"
-            if not self._ready.done():
-                self._ready.set_exception(RuntimeError(f"leader bus {self.name}: worker process ended"))
+    def _ended(self, unasked: bool, code: int | None) -> None:
+        if unasked:      # no more readings: the joints go stale and hold
+            self.up = False
+            self.counters.last_error = f"worker process ended (exit code {'?' if code is None else code})"
 
-    def _on_message(self, msg: tuple[Any, ...]) -> None:
+    def _apply(self, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
         if kind == "text":
             self.counters.last_error = str(msg[1])

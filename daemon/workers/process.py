@@ -226,7 +226,114 @@ class RemoteBus:
         return call
 
 
-class ProcessBusWorker:
+class ChildHandle:
+    """The daemon's hold on a worker process, whatever its work (a follower bus's, a leader
+    bus's): the child by pid, its control channel, the fork server that forked it (its own
+    when none was given) and the receiver thread that waits on the channel. ``what`` names
+    it in messages ("bus arm")."""
+
+    what: str
+    proc: WorkerProcess | None
+    forkserver: ForkServer | None
+    _own_server: bool
+    _ctl: Connection | None
+    _send_lock: threading.Lock
+    _ready: concurrent.futures.Future[None]
+    _receiver: threading.Thread | None
+    _stopped: bool
+
+    def stop(self, timeout: float = 1.0) -> None:
+        raise NotImplementedError
+
+    def _fork(self, setup: Mapping[str, Any], datagrams: int, log_level: int,
+              thread_name: str) -> list[socket.socket]:
+        """Fork the child with a control channel and ``datagrams`` SEQPACKET channels (their
+        child ends go along, in that order), start the receiver thread ``thread_name`` on the
+        control channel; returns this side's ends of the datagram channels."""
+        ctl_parent, ctl_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        pairs = [socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET) for _ in range(datagrams)]
+        ours = [ctl_parent, *(p for p, _c in pairs)]
+        theirs = [ctl_child, *(c for _p, c in pairs)]
+        if self.forkserver is None:
+            self.forkserver = worker_fork_server(log_level=log_level)
+        try:
+            self.proc = self.forkserver.fork_worker(setup, [end.fileno() for end in theirs])
+        except BaseException:
+            for end in ours:
+                end.close()
+            self._close_own_server()
+            raise
+        finally:
+            for end in theirs:
+                end.close()
+        self._ctl = Connection(ctl_parent.detach())
+        self._receiver = threading.Thread(target=self._receive, name=thread_name, daemon=True)
+        self._receiver.start()
+        for end in ours[1:]:
+            end.setblocking(False)
+        return ours[1:]
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT) -> None:
+        """Block until the child has opened its port; raises (and stops it) when it cannot."""
+        try:
+            self._ready.result(timeout)
+        except concurrent.futures.TimeoutError:
+            self.stop()
+            raise RuntimeError(f"{self.what}: worker process did not start within {timeout:g} s") from None
+        except BaseException:
+            self.stop()
+            raise
+
+    def _close_own_server(self) -> None:
+        if self._own_server and self.forkserver is not None:
+            self.forkserver.close()
+
+    @property
+    def alive(self) -> bool:
+        return (self.proc is not None and self.proc.poll() is None and self._receiver is not None
+                and self._receiver.is_alive())
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def _send(self, msg: tuple[Any, ...]) -> None:
+        assert self._ctl is not None
+        with self._send_lock:
+            self._ctl.send(msg)
+
+    def _receive(self) -> None:
+        """The receiver thread: every control message to :meth:`_apply` until the channel
+        ends, then :meth:`_ended` (the child's exit code when it ended unasked)."""
+        ctl = self._ctl
+        assert ctl is not None
+        try:
+            while True:
+                try:
+                    msg = ctl.recv()
+                except (EOFError, OSError, TypeError):   # TypeError: closed by stop()
+                    break
+                try:
+                    self._apply(msg)
+                except Exception:   # a malformed message must not end the channel
+                    log.exception("%s: bad message from the worker process", self.what)
+        finally:
+            unasked = not self._stopped
+            code = self.proc.poll() if self.proc is not None else None
+            if unasked:
+                log.error("%s: worker process ended (exit code %s)", self.what, "?" if code is None else code)
+            if not self._ready.done():
+                self._ready.set_exception(RuntimeError(f"{self.what}: worker process ended"))
+            self._ended(unasked, code)
+
+    def _apply(self, msg: tuple[Any, ...]) -> None:
+        raise NotImplementedError
+
+    def _ended(self, unasked: bool, code: int | None) -> None:
+        """The control channel ended (``unasked``: not by a stop)."""
+
+
+class ProcessBusWorker(ChildHandle):
     """A bus worker in a child process; the attributes the daemon reads are kept current by
     a receiver thread from the child's messages (see the module docstring)."""
 
@@ -245,6 +352,7 @@ class ProcessBusWorker:
         temperature_ids: Sequence[int] = (),
     ) -> None:
         self.name = name
+        self.what = f"bus {name}"
         self.spec = spec
         self.temperature_ids = tuple(int(i) for i in temperature_ids)
         self.ids = tuple(int(i) for i in ids)
@@ -293,9 +401,6 @@ class ProcessBusWorker:
         its three channel ends and the standard streams open, logs through a handler of its
         own, freezes the inherited heap (no collection touches the shared pages) and leaves
         with ``os._exit``."""
-        ctl_parent, ctl_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-        goal_parent, goal_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        rep_parent, rep_child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         setup = {
             "name": self.name, "protocol": self.spec.protocol, "port": self.spec.port,
             "baudrate": self.spec.baudrate, "models": dict(self.spec.models),
@@ -306,38 +411,10 @@ class ProcessBusWorker:
             "last_goals": self.last_goals.tolist(),
             "entry": f"{__name__}:child_main", "prepare": f"{__name__}:import_driver",
         }
-        if self.forkserver is None:
-            self.forkserver = worker_fork_server(log_level=self.log_level)
-        try:
-            self.proc = self.forkserver.fork_worker(
-                setup, (ctl_child.fileno(), goal_child.fileno(), rep_child.fileno()))
-        except BaseException:
-            for end in (ctl_parent, goal_parent, rep_parent):
-                end.close()
-            self._close_own_server()
-            raise
-        finally:
-            for end in (ctl_child, goal_child, rep_child):
-                end.close()
-        goal_parent.setblocking(False)
-        rep_parent.setblocking(False)
+        goal_parent, rep_parent = self._fork(setup, 2, self.log_level, f"servoflow-bus-{self.name}-rx")
         self._reports = rep_parent
         self.mailbox = GoalPoster(goal_parent, len(self.ids))
-        self._ctl = Connection(ctl_parent.detach())
-        self._receiver = threading.Thread(target=self._receive, name=f"servoflow-bus-{self.name}-rx", daemon=True)
-        self._receiver.start()
         self._jobs = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"servoflow-bus-{self.name}-job")
-
-    def wait_ready(self, timeout: float = READY_TIMEOUT) -> None:
-        """Block until the child has opened its port; raises (and stops it) when it cannot."""
-        try:
-            self._ready.result(timeout)
-        except concurrent.futures.TimeoutError:
-            self.stop()
-            raise RuntimeError(f"bus {self.name}: worker process did not start within {timeout:g} s") from None
-        except BaseException:
-            self.stop()
-            raise
 
     def start(self) -> None:
         self.launch()
@@ -375,25 +452,7 @@ class ProcessBusWorker:
         self._fail_pending(RuntimeError(f"bus {self.name}: worker stopped"))
         self._close_own_server()
 
-    def _close_own_server(self) -> None:
-        if self._own_server and self.forkserver is not None:
-            self.forkserver.close()
-
-    @property
-    def alive(self) -> bool:
-        return (self.proc is not None and self.proc.poll() is None and self._receiver is not None
-                and self._receiver.is_alive())
-
-    @property
-    def pid(self) -> int | None:
-        return self.proc.pid if self.proc is not None else None
-
     # -- requests ------------------------------------------------------------------------
-    def _send(self, msg: tuple[Any, ...]) -> None:
-        assert self._ctl is not None
-        with self._send_lock:
-            self._ctl.send(msg)
-
     def request(self, kind: str, *args: Any) -> concurrent.futures.Future[Any]:
         fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
         with self._send_lock:
@@ -457,27 +516,8 @@ class ProcessBusWorker:
         return list(self.request("take_trace").result(CALL_TIMEOUT))
 
     # -- what the child reports ------------------------------------------------------------
-    def _receive(self) -> None:
-        ctl = self._ctl
-        assert ctl is not None
-        try:
-            while True:
-                try:
-                    msg = ctl.recv()
-                except (EOFError, OSError, TypeError):   # TypeError: closed by stop()
-                    break
-                try:
-                    self._apply(msg)
-                except Exception:   # a malformed report must not end the channel
-                    log.exception("bus %s: bad message from the worker process", self.name)
-        finally:
-            if not self._stopped:
-                log.error("bus %s: worker process ended (exit code %s)", self.name,
-                          self.proc.poll() if self.proc is not None else "?")
-            exc = RuntimeError(f"bus {self.name}: worker process ended")
-            if not self._ready.done():
-                self._ready.set_exception(exc)
-            self._fail_pending(exc)
+    def _ended(self, unasked: bool, code: int | None) -> None:
+        self._fail_pending(RuntimeError(f"bus {self.name}: worker process ended"))
 
     def poll(self) -> None:
         """Take the child's newest report (loop thread, every tick: one non-blocking recv
