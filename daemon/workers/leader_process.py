@@ -36,7 +36,6 @@ import gc
 import logging
 import math
 import select
-import signal
 import socket
 import threading
 import time
@@ -48,9 +47,9 @@ import numpy as np
 
 from ..base.clock import set_thread_timer_slack
 from ..base.latency import LatencyStats
-from .forkserver import ForkServer, WorkerProcess, close_inherited
+from .forkserver import ForkServer, WorkerProcess
 from .leader import LeaderCounters, LeaderWorker, OnRead, ReadOnlyBus
-from .process import BusSpec, ChildHandle, _own_logging, _pack_error, unpack_error
+from .process import BusSpec, ChildHandle, Record, _pack_error, settle_child, unpack_error
 
 log = logging.getLogger(__name__)
 
@@ -70,17 +69,15 @@ def report_dtype(n: int) -> np.dtype:
                      ("counters", "<i8", (len(COUNTERS),)), ("scalars", "<f8", (4,))])
 
 
-class LeaderReport:
-    """A preallocated report with views on its fields (no allocation per read)."""
+class LeaderReport(Record):
+    """A report with views on its fields."""
 
     def __init__(self, n: int) -> None:
-        self.array = np.zeros(1, dtype=report_dtype(n))
-        self.raw = self.array.view(np.uint8)
-        a = self.array
-        self.positions = a["positions"][0]
-        self.answered = a["answered"][0]
-        self.counters = a["counters"][0]
-        self.scalars = a["scalars"][0]
+        super().__init__(report_dtype(n))
+        self.positions = self.field("positions")
+        self.answered = self.field("answered")
+        self.counters = self.field("counters")
+        self.scalars = self.field("scalars")
 
 
 # -- the daemon's side ---------------------------------------------------------------------
@@ -298,12 +295,7 @@ class _ChildLeaderWorker(LeaderWorker):
 def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
     """The child's life, from the fork server's fork (see LeaderProcessWorker.launch);
     returns its exit code."""
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, signal.SIG_IGN)
-    with contextlib.suppress(ValueError):
-        signal.set_wakeup_fd(-1)
-    close_inherited(keep)
-    _own_logging(f"{cfg['name']} (leader)", cfg["log_level"])
+    settle_child(keep, f"{cfg['name']} (leader)", cfg["log_level"])
     ctl_fd, rep_fd = keep
     ctl = Connection(ctl_fd)
     reports = socket.socket(fileno=rep_fd)

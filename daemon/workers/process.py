@@ -91,15 +91,26 @@ def goal_dtype(n: int) -> np.dtype:
     return np.dtype([("head", "<f8", (3,)), ("goals", "<i8", (n,)), ("active", "u1", (n,))])
 
 
-class GoalRecord:
-    """A preallocated goal datagram with views on its fields (no allocation per tick)."""
+class Record:
+    """One preallocated fixed-size datagram of ``dtype``: ``raw`` is what is sent and
+    received in place, :meth:`field` a view on one of its fields (no allocation per use)."""
+
+    def __init__(self, dtype: np.dtype) -> None:
+        self.array = np.zeros(1, dtype=dtype)
+        self.raw = self.array.view(np.uint8)
+
+    def field(self, name: str) -> np.ndarray:
+        return self.array[name][0]
+
+
+class GoalRecord(Record):
+    """A goal datagram with views on its fields."""
 
     def __init__(self, n: int) -> None:
-        self.array = np.zeros(1, dtype=goal_dtype(n))
-        self.raw = self.array.view(np.uint8)
-        self.head = self.array["head"][0]
-        self.goals = self.array["goals"][0]
-        self.active = self.array["active"][0]
+        super().__init__(goal_dtype(n))
+        self.head = self.field("head")
+        self.goals = self.field("goals")
+        self.active = self.field("active")
 
 
 COUNTERS = ("writes", "write_errors", "reads", "read_errors", "missing_replies", "error_checks", "port_gone")
@@ -117,24 +128,22 @@ def report_dtype(n: int) -> np.dtype:
     ])
 
 
-class ReportRecord:
-    """A preallocated report with views on its fields."""
+class ReportRecord(Record):
+    """A report with views on its fields."""
 
     def __init__(self, n: int) -> None:
-        self.array = np.zeros(1, dtype=report_dtype(n))
-        self.raw = self.array.view(np.uint8)
-        a = self.array
-        self.present = a["present"][0]
-        self.present_at = a["present_at"][0]
-        self.velocity = a["velocity"][0]
-        self.load = a["load"][0]
-        self.temperature = a["temperature"][0]
-        self.voltage = a["voltage"][0]
-        self.checked_at = a["checked_at"][0]
-        self.hardware_error = a["hardware_error"][0]
-        self.pending_error = a["pending_error"][0]
-        self.counters = a["counters"][0]
-        self.scalars = a["scalars"][0]
+        super().__init__(report_dtype(n))
+        self.present = self.field("present")
+        self.present_at = self.field("present_at")
+        self.velocity = self.field("velocity")
+        self.load = self.field("load")
+        self.temperature = self.field("temperature")
+        self.voltage = self.field("voltage")
+        self.checked_at = self.field("checked_at")
+        self.hardware_error = self.field("hardware_error")
+        self.pending_error = self.field("pending_error")
+        self.counters = self.field("counters")
+        self.scalars = self.field("scalars")
 
 
 # -- errors across the process boundary ------------------------------------------------------
@@ -818,12 +827,7 @@ def import_driver(cfg: Mapping[str, Any]) -> None:
 def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
     """The child's life, from the fork server's fork (see ProcessBusWorker.launch); returns
     its exit code."""
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, signal.SIG_IGN)
-    with contextlib.suppress(ValueError):
-        signal.set_wakeup_fd(-1)
-    close_inherited(keep)
-    _own_logging(cfg["name"], cfg["log_level"])
+    settle_child(keep, cfg["name"], cfg["log_level"])
     ctl_fd, goal_fd, rep_fd = keep
     ctl = Connection(ctl_fd)
     goals = socket.socket(fileno=goal_fd)
@@ -841,6 +845,17 @@ def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
     finally:
         child.close()
     return 0
+
+
+def settle_child(keep: Sequence[int], name: str, level: int) -> None:
+    """A worker child's first steps: the stop signals ignored (see the module docstring),
+    every inherited descriptor but ``keep`` closed, logging of its own."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    with contextlib.suppress(ValueError):
+        signal.set_wakeup_fd(-1)
+    close_inherited(keep)
+    _own_logging(name, level)
 
 
 def _own_logging(name: str, level: int) -> None:
