@@ -116,6 +116,7 @@ class LeaderProcessWorker(ChildHandle):
         self._ready: concurrent.futures.Future[None] = concurrent.futures.Future()
         self._receiver: threading.Thread | None = None
         self._stopped = False
+        self._gone = False               # the child ended unasked
 
     # -- lifecycle --------------------------------------------------------------------
     def launch(self) -> None:
@@ -183,7 +184,8 @@ class LeaderProcessWorker(ChildHandle):
         for i, name in enumerate(COUNTERS):
             setattr(c, name, int(rec.counters[i]))
         at, duration, up, rate = (float(v) for v in rec.scalars)
-        self.up = up > 0.0
+        # a report still queued when the child died must not show its bus up again
+        self.up = up > 0.0 and not self._gone
         self.rate = rate
         if duration == duration:
             self.read_time.record(duration)
@@ -197,6 +199,7 @@ class LeaderProcessWorker(ChildHandle):
 
     def _ended(self, unasked: bool, code: int | None) -> None:
         if unasked:      # no more readings: the joints go stale and hold
+            self._gone = True
             self.up = False
             self.counters.last_error = f"worker process ended (exit code {'?' if code is None else code})"
 
