@@ -140,3 +140,19 @@ def test_the_daemon_sees_the_child_end_when_its_report_socket_closes(halves: Hal
     assert len(halves.readings) == 1 and halves.parent._reports is None
     halves.parent.poll()                   # nothing more, no error
     assert math.isfinite(halves.readings[0][0])
+
+
+def test_a_reading_that_breaks_the_mapping_does_not_stop_the_loop(halves: Halves) -> None:
+    from servoflow.daemon.loop.leaders import LeaderInput
+
+    leaders = LeaderInput.__new__(LeaderInput)      # only what poll uses
+    leaders._processes = (halves.parent,)
+    leaders.poll_errors = 0
+
+    def broken(pos: Any, at: float) -> None:
+        raise ValueError("bad reading")
+
+    halves.parent.on_read = broken
+    halves.child.cycle()
+    leaders.poll()
+    assert leaders.poll_errors == 1

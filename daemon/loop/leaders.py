@@ -101,6 +101,7 @@ class LeaderInput:
         for lb in self.buses:
             self.driven[lb.joints] = True
         self._processes: tuple[LeaderProcessWorker, ...] = ()   # the workers polled each tick
+        self.poll_errors = 0
         self._lo = np.array([j.min for j in config.joints])
         self._hi = np.array([j.max for j in config.joints])
         self._wraps = np.array([j.period is not None for j in config.joints])
@@ -209,7 +210,12 @@ class LeaderInput:
         """The readings the leader worker processes sent since the last tick, into the inbox
         (the loop thread, at the start of a tick, before it takes targets)."""
         for worker in self._processes:
-            worker.poll()
+            try:
+                worker.poll()
+            except Exception:   # a reading that breaks the mapping must not stop the robot's loop
+                self.poll_errors += 1
+                if self.poll_errors <= 10:
+                    log.exception("leader bus %s: a reading could not be taken", worker.name)
 
     def service(self) -> None:
         for lb in self.buses:
