@@ -2,7 +2,8 @@
 
 A leader bus (``role = "leader"``) carries servos a person moves by hand; their angles are
 targets for the follower's joints (:mod:`..loop.leaders`). Its worker is a thread of its own,
-like any bus's, but it has no goal mailbox and no write path: it only ever holds a
+or the same class run in a process of its own (:mod:`.leader_process`), like any bus's, but
+it has no goal mailbox and no write path: it only ever holds a
 :class:`ReadOnlyBus`, which lets it do two things, a sync read of present positions and
 torque off. A leader servo that was away (the port gone, the servo silent) gets torque off
 again the first time it answers, since a servo powered up anew may come back with torque on.
@@ -14,8 +15,9 @@ read's own duration. The time allowed for a read is the median of the recent one
 previous tick and the follower's goal write, which share the CPU and (the loop) the
 interpreter lock with this thread, so it comes out slower and ends after the deadline more
 often, and a reading that misses its tick waits a whole period (bench/README.md,
-"Leader-arm teleoperation", has the measurements). When one read takes longer than a
-period, the next starts as soon as it is done: the bus is read as fast as its wire allows.
+"Leader-arm teleoperation", has the measurements; the process form, which shares no
+interpreter lock, allows a higher percentile). When one read takes longer than a period,
+the next starts as soon as it is done: the bus is read as fast as its wire allows.
 """
 from __future__ import annotations
 
@@ -72,10 +74,11 @@ class ReadOnlyBus:
 
 
 class ReadAllowance:
-    """How long to allow for one read: :data:`READ_QUANTILE` of the recent durations (the
+    """How long to allow for one read: ``quantile`` (percent) of the recent durations (the
     longest so far until READ_REFRESH reads are in); :attr:`known` once one read is in."""
 
-    def __init__(self) -> None:
+    def __init__(self, quantile: float = READ_QUANTILE) -> None:
+        self.quantile = float(quantile)
         self._window = np.full(READ_WINDOW, np.nan)
         self._n = 0
         self.seconds = math.nan
@@ -90,7 +93,7 @@ class ReadAllowance:
         if self._n < READ_REFRESH:
             self.seconds = duration if not self.seconds >= duration else self.seconds
         elif self._n % READ_REFRESH == 0:
-            self.seconds = float(np.nanpercentile(self._window, READ_QUANTILE))
+            self.seconds = float(np.nanpercentile(self._window, self.quantile))
 
 
 @dataclass
@@ -114,7 +117,7 @@ class LeaderWorker:
     def __init__(self, name: str, bus: ReadOnlyBus, ids: Sequence[int], *, period: float,
                  on_read: OnRead, clock: Callable[[], float] = time.monotonic,
                  deadline: Callable[[], float] | None = None,
-                 realtime_priority: int | None = None) -> None:
+                 realtime_priority: int | None = None, read_quantile: float = READ_QUANTILE) -> None:
         if not isinstance(bus, ReadOnlyBus):
             raise TypeError("a leader worker takes a ReadOnlyBus: it must never write a goal")
         self.name = name
@@ -128,11 +131,12 @@ class LeaderWorker:
         self.realtime_priority = realtime_priority
         self.counters = LeaderCounters()
         self.read_time = LatencyStats()
-        self.allowance = ReadAllowance()
+        self.allowance = ReadAllowance(read_quantile)
         self.present = np.zeros(n, dtype=np.int64)
         self.present_at = np.full(n, math.nan)
         self.up = True
         self.rate = 0.0                      # reads per second, over about the last second
+        self.last_read_s = math.nan          # the last read's duration (NaN: it failed)
         self._rate_t0 = math.nan
         self._rate_n = 0
         self._absent: set[int] = set()       # servos that did not answer the last read
@@ -160,10 +164,14 @@ class LeaderWorker:
         if self.realtime_priority is not None:
             set_thread_realtime(self.realtime_priority)
         while not self._stop.is_set():
-            wait = self.next_start() - self.clock()
-            if wait > 0 and self._stop.wait(wait):
+            if self._pause(self.next_start() - self.clock()):
                 break
             self.cycle()
+
+    def _pause(self, seconds: float) -> bool:
+        """Wait ``seconds`` (none when not positive); True when told to stop meanwhile.
+        The worker process's form also serves its control channel here."""
+        return self._stop.wait(seconds) if seconds > 0 else self._stop.is_set()
 
     def next_start(self) -> float:
         """When the next read should begin: early enough to be done :data:`READ_LEAD`
@@ -192,12 +200,14 @@ class LeaderWorker:
         except BusError as exc:
             # nobody answered: whoever answers next gets torque off first
             self._absent = set(self.ids)
+            self.last_read_s = math.nan
             self._failed("read", exc)
             self.on_read({}, self.clock())
             return
         now = self.clock()
-        self.allowance.record(now - start)
-        self.read_time.record(now - start)
+        self.last_read_s = now - start
+        self.allowance.record(self.last_read_s)
+        self.read_time.record(self.last_read_s)
         self.counters.reads += 1
         self._count_rate(now)
         self._ok()
