@@ -37,7 +37,11 @@ Goals: latency p99 <= 2 loop periods + the leader read's wire time; peak jerk at
 lower than the plain loop's; tracking RMS <= the plain loop's + the designed lag.
 
     .venv/bin/python bench/teleop.py [--seconds 8] [--rates 250,500] [--smoothing S]
-                                     [--leader-worker auto|thread|process]
+                                     [--leader-worker auto|thread|process] [--realtime]
+
+``--realtime`` runs the daemon with ``[daemon] realtime_priority = 10`` (its loop SCHED_FIFO,
+workers one below, where permitted), as bench/loop.py and bench/fleet.py can, and as a robot
+set up for teleoperation would; without it the daemon keeps the normal scheduler (the default).
 
 ``--offline`` runs no emulator: it prints the table the default ``smoothing`` was chosen by,
 each prefilter form and time constant on this trajectory and its detents, simulated (reads
@@ -314,7 +318,8 @@ def late_share(reads: list[tuple[float, dict[int, int]]], ticks: np.ndarray, per
     return float(np.mean(waits > period / 2)) if len(waits) else math.nan
 
 
-def config_text(tmp: Path, rate: float, smoothing: float, leader_worker: str = "auto") -> str:
+def config_text(tmp: Path, rate: float, smoothing: float, leader_worker: str = "auto",
+                realtime_priority: int = 0) -> str:
     joints = "".join(f"""
 [[joint]]
 name = "j{k}"
@@ -338,6 +343,7 @@ smoothing = {smoothing}
 [daemon]
 rate_hz = {rate}
 stale_after = 0.3
+realtime_priority = {realtime_priority}
 control_socket = "{tmp}/ctl.sock"
 
 [[bus]]
@@ -358,10 +364,10 @@ worker = "{leader_worker}"
 
 
 def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us: int,
-                  leader_worker: str = "auto") -> Result:
+                  leader_worker: str = "auto", realtime_priority: int = 0) -> Result:
     with tempfile.TemporaryDirectory(prefix="sf-teleop-") as d:
         tmp = Path(d)
-        text = config_text(tmp, rate, smoothing, leader_worker)
+        text = config_text(tmp, rate, smoothing, leader_worker, realtime_priority)
         with rig(tmp, text, return_delay_us) as h:
             config = parse_config(text, "teleop.toml")
             daemon = Daemon(config, bus_options={"margin_s": 0.05})
@@ -528,6 +534,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--leader-worker", choices=("auto", "thread", "process"), default="auto",
                    help="the leader bus's `worker` setting (default auto: a process from "
                    f"{PROCESS_WORKER_HZ:g} Hz, as the config's)")
+    p.add_argument("--realtime", action="store_true",
+                   help="the daemon with `realtime_priority = 10` (SCHED_FIFO where permitted, as a "
+                   "robot tuned for teleop runs it; the plain loop stays a normal process)")
     p.add_argument("--offline", action="store_true",
                    help="no emulator: the prefilter forms and time constants on this trajectory, simulated")
     args = p.parse_args(argv)
@@ -536,7 +545,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     load = os.getloadavg()
     plain = run_plain(args.seconds, args.return_delay)
-    rows = [run_servoflow(float(r), args.seconds, args.smoothing, args.return_delay, args.leader_worker)
+    priority = 10 if args.realtime else 0
+    rows = [run_servoflow(float(r), args.seconds, args.smoothing, args.return_delay, args.leader_worker, priority)
             for r in args.rates.split(",")]
     print("| loop | latency p50 | latency p99 | goal p99 <= | peak jerk | jerk vs plain | tracking RMS | goal RMS <= |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
@@ -561,6 +571,7 @@ def main(argv: list[str] | None = None) -> int:
           f"emulator and hand in processes of their own; detents {DETENT:.1f} deg; {smoothing}; "
           f"follower f = {F:g} Hz, zeta = {ZETA:g}, r = 0; "
           f"return delay {args.return_delay} us; "
+          f"daemon {'SCHED_FIFO 10 where permitted' if args.realtime else 'normal scheduling'}; "
           f"leader read wire time {read_wire_s(args.return_delay) * 1e3:.2f} ms, goal write {write_wire_s() * 1e3:.2f} ms; "
           f"{len(plain.latencies)} / {', '.join(str(len(r.latencies)) for r in rows)} detent steps timed; "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at start, "
