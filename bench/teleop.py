@@ -38,6 +38,7 @@ lower than the plain loop's; tracking RMS <= the plain loop's + the designed lag
 
     .venv/bin/python bench/teleop.py [--seconds 8] [--rates 250,500] [--smoothing S]
                                      [--leader-worker auto|thread|process] [--realtime]
+                                     [--repeat N]
 
 ``--realtime`` runs the daemon with ``[daemon] realtime_priority = 10`` (its loop SCHED_FIFO,
 workers one below, where permitted), as bench/loop.py and bench/fleet.py can, and as a robot
@@ -259,6 +260,16 @@ class Result:
     rms: float
     lag_rms: float
     late: float = math.nan      # share of leader readings that waited over half a period for a tick
+
+
+def pooled(runs: list[Result]) -> Result:
+    """Repeated runs of one loop as one: every detent step's latency together (one run times
+    under 200 steps, too few for a p99 of its own), the median of the runs' peak jerks and
+    tracking RMS (the same trajectory each time)."""
+    first = runs[0]
+    return Result(first.label, first.period, np.concatenate([r.latencies for r in runs]),
+                  float(np.median([r.jerk for r in runs])), float(np.median([r.rms for r in runs])),
+                  first.lag_rms, float(np.mean([r.late for r in runs])))
 
 
 def tracking(t: np.ndarray, commanded: np.ndarray, t0: float) -> float:
@@ -534,6 +545,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--leader-worker", choices=("auto", "thread", "process"), default="auto",
                    help="the leader bus's `worker` setting (default auto: a process from "
                    f"{PROCESS_WORKER_HZ:g} Hz, as the config's)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="runs of each loop, in turn; the latency percentiles pool every run's steps")
     p.add_argument("--realtime", action="store_true",
                    help="the daemon with `realtime_priority = 10` (SCHED_FIFO where permitted, as a "
                    "robot tuned for teleop runs it; the plain loop stays a normal process)")
@@ -544,10 +557,20 @@ def main(argv: list[str] | None = None) -> int:
         offline([float(r) for r in args.rates.split(",")], args.seconds)
         return 0
     load = os.getloadavg()
-    plain = run_plain(args.seconds, args.return_delay)
     priority = 10 if args.realtime else 0
-    rows = [run_servoflow(float(r), args.seconds, args.smoothing, args.return_delay, args.leader_worker, priority)
-            for r in args.rates.split(",")]
+    rates = [float(r) for r in args.rates.split(",")]
+    runs: list[list[Result]] = [[] for _ in range(1 + len(rates))]
+    for _ in range(args.repeat):
+        runs[0].append(run_plain(args.seconds, args.return_delay))
+        for i, rate in enumerate(rates):
+            runs[1 + i].append(run_servoflow(rate, args.seconds, args.smoothing, args.return_delay,
+                                             args.leader_worker, priority))
+    plain, *rows = [pooled(r) for r in runs]
+    if args.repeat > 1:
+        print(f"{args.repeat} runs each, in turn; latency over all their detent steps; jerk and RMS the "
+              "runs' medians; latency p99 of each run: "
+              + "; ".join(f"{r[0].label}: " + ", ".join(f"{np.percentile(x.latencies[:, 0], 99) * 1e3:.2f}"
+                                                         for x in r) for r in runs) + " ms\n")
     print("| loop | latency p50 | latency p99 | goal p99 <= | peak jerk | jerk vs plain | tracking RMS | goal RMS <= |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in [plain, *rows]:
