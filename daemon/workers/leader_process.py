@@ -72,12 +72,13 @@ def report_dtype(n: int) -> np.dtype:
 class LeaderReport(Record):
     """A report with views on its fields."""
 
+    positions: np.ndarray
+    answered: np.ndarray
+    counters: np.ndarray
+    scalars: np.ndarray
+
     def __init__(self, n: int) -> None:
         super().__init__(report_dtype(n))
-        self.positions = self.field("positions")
-        self.answered = self.field("answered")
-        self.counters = self.field("counters")
-        self.scalars = self.field("scalars")
 
 
 # -- the daemon's side ---------------------------------------------------------------------

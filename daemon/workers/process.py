@@ -93,11 +93,14 @@ def goal_dtype(n: int) -> np.dtype:
 
 class Record:
     """One preallocated fixed-size datagram of ``dtype``: ``raw`` is what is sent and
-    received in place, :meth:`field` a view on one of its fields (no allocation per use)."""
+    received in place, and every field is an attribute of the same name, a view on the
+    datagram (no allocation per use; subclasses declare them for the type checker)."""
 
     def __init__(self, dtype: np.dtype) -> None:
         self.array = np.zeros(1, dtype=dtype)
         self.raw = self.array.view(np.uint8)
+        for name in dtype.names or ():
+            setattr(self, name, self.field(name))
 
     def field(self, name: str) -> np.ndarray:
         return self.array[name][0]
@@ -106,11 +109,12 @@ class Record:
 class GoalRecord(Record):
     """A goal datagram with views on its fields."""
 
+    head: np.ndarray
+    goals: np.ndarray
+    active: np.ndarray
+
     def __init__(self, n: int) -> None:
         super().__init__(goal_dtype(n))
-        self.head = self.field("head")
-        self.goals = self.field("goals")
-        self.active = self.field("active")
 
 
 COUNTERS = ("writes", "write_errors", "reads", "read_errors", "missing_replies", "error_checks", "port_gone")
@@ -131,19 +135,20 @@ def report_dtype(n: int) -> np.dtype:
 class ReportRecord(Record):
     """A report with views on its fields."""
 
+    present: np.ndarray
+    present_at: np.ndarray
+    velocity: np.ndarray
+    load: np.ndarray
+    temperature: np.ndarray
+    voltage: np.ndarray
+    checked_at: np.ndarray
+    hardware_error: np.ndarray
+    pending_error: np.ndarray
+    counters: np.ndarray
+    scalars: np.ndarray
+
     def __init__(self, n: int) -> None:
         super().__init__(report_dtype(n))
-        self.present = self.field("present")
-        self.present_at = self.field("present_at")
-        self.velocity = self.field("velocity")
-        self.load = self.field("load")
-        self.temperature = self.field("temperature")
-        self.voltage = self.field("voltage")
-        self.checked_at = self.field("checked_at")
-        self.hardware_error = self.field("hardware_error")
-        self.pending_error = self.field("pending_error")
-        self.counters = self.field("counters")
-        self.scalars = self.field("scalars")
 
 
 # -- errors across the process boundary ------------------------------------------------------
