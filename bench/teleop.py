@@ -305,7 +305,10 @@ def latencies(steps: list[tuple[float, int, float]], reads: list[tuple[float, di
     """Per detent step: the first read that saw it, then the first write carrying that read."""
     out = []
     read_t = np.array([r[0] for r in reads])
-    stamps = np.array([w[0] for w in writes])
+    # A write that carries no new target has no stamp (NaN); as the newest target it carries
+    # is the one before, the running maximum stands in for it, which also keeps the stamps
+    # sorted for the search below (NaNs in the middle would send it astray).
+    stamps = np.nan_to_num(np.fmax.accumulate(np.array([w[0] for w in writes], dtype=float)), nan=-np.inf)
     for t_step, k, angle in steps:
         want = int(UNITS.to_ticks(angle))
         i = int(np.searchsorted(read_t, t_step))
