@@ -57,34 +57,32 @@ class Clock(Protocol):
     def sleep_until(self, t: float) -> None: ...
 
 
-def set_thread_realtime(priority: int, native_id: int = 0) -> bool:
-    """Put a thread (``native_id``; 0 = the calling one) under SCHED_FIFO at ``priority``
-    (Linux: scheduling policy is per thread); returns whether it took effect."""
+def _fifo(priority: int, native_id: int = 0) -> OSError | ValueError | None:
+    """Put a thread under SCHED_FIFO at ``priority``: None when it took effect, else why not.
+    Quiet, as the loop thread's hot path needs it (:meth:`RealClock.below_workers`)."""
     setter = getattr(os, "sched_setscheduler", None)
     policy = getattr(os, "SCHED_FIFO", None)
     if setter is None or policy is None:
-        return False
+        return OSError("no per-thread real-time scheduling here")
     # Threads and processes started from the loop thread later (inputs, an emulator) must
     # not inherit the real-time policy.
     policy |= getattr(os, "SCHED_RESET_ON_FORK", 0)
     try:
         setter(native_id, policy, os.sched_param(priority))
     except (OSError, ValueError) as exc:   # EPERM without the privilege
-        log.debug("thread %s stays a normal thread (SCHED_FIFO %d refused: %s)",
-                  threading.current_thread().name, priority, exc)
-        return False
-    log.debug("thread %s runs under SCHED_FIFO priority %d", threading.current_thread().name, priority)
-    return True
+        return exc
+    return None
 
 
-def _set_fifo(priority: int) -> bool:
-    """The calling thread's SCHED_FIFO priority changed, quietly (a thread already under
-    SCHED_FIFO, on the loop's hot path: no logging)."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
-                              os.sched_param(priority))
-    except (AttributeError, OSError, ValueError):
+def set_thread_realtime(priority: int, native_id: int = 0) -> bool:
+    """Put a thread (``native_id``; 0 = the calling one) under SCHED_FIFO at ``priority``
+    (Linux: scheduling policy is per thread); returns whether it took effect."""
+    refused = _fifo(priority, native_id)
+    name = threading.current_thread().name
+    if refused is not None:
+        log.debug("thread %s stays a normal thread (SCHED_FIFO %d refused: %s)", name, priority, refused)
         return False
+    log.debug("thread %s runs under SCHED_FIFO priority %d", name, priority)
     return True
 
 
@@ -153,12 +151,12 @@ class RealClock:
         if own is None or threading.get_native_id() not in self._raised:
             yield
             return
-        lowered = _set_fifo(max(1, own - 2))
+        lowered = _fifo(max(1, own - 2)) is None
         try:
             yield
         finally:
             if lowered:
-                _set_fifo(own)
+                _fifo(own)
 
     def release_threads(self) -> None:
         """Return the threads :meth:`prepare_thread` made real-time to the normal policy
