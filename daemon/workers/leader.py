@@ -91,7 +91,8 @@ class ReadAllowance:
         self._window[self._n % READ_WINDOW] = duration
         self._n += 1
         if self._n < READ_REFRESH:
-            self.seconds = duration if not self.seconds >= duration else self.seconds
+            if not self.seconds >= duration:      # the longest so far (NaN before the first)
+                self.seconds = duration
         elif self._n % READ_REFRESH == 0:
             self.seconds = float(np.nanpercentile(self._window, self.quantile))
 
