@@ -25,10 +25,8 @@ are the emulated servo's business, not the physics'.
 """
 from __future__ import annotations
 
-import functools
 import math
 import random
-from collections.abc import Callable
 from dataclasses import dataclass
 
 from servoflow.drivers.control_table import Model, get_family
@@ -96,6 +94,7 @@ class ServoMotion:
         self.model = model
         self.units = motion_units(model)
         self._top_tick = float(model.resolution - 1)    # the highest tick of one turn
+        self._top_velocity = model.max_speed_dps * self.units.ticks_per_deg   # ticks/s, no load
         self._rng = random.Random(rng_seed)
         self.min_position = 0.0
         self.max_position = float(model.resolution - 1)
@@ -245,25 +244,41 @@ class ServoMotion:
     def step(self, dt: float) -> None:
         if dt <= 0.0:
             return
-        remaining = dt
-        integrate: Callable[[float], None]
         if self.control == "position":
-            # The speed and acceleration limits hold for the whole step (registers change
-            # between steps): worked out once, not per substep. The emulator steps every servo
-            # for every packet, so this is most of a robot's emulator's CPU.
-            integrate = functools.partial(self._integrate_position, vmax=self.max_velocity,
-                                          amax=self.max_acceleration)
+            self._step_position(dt)
         else:
-            integrate = self._integrate_velocity
+            remaining = dt
+            while remaining > 1e-12:
+                if self._settled():
+                    self.velocity = 0.0
+                    self.acceleration = 0.0
+                    break
+                h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
+                self._integrate_velocity(h)
+                remaining -= h
+        self._update_sensors(dt)
+
+    def _step_position(self, dt: float) -> None:
+        """The substeps of :meth:`step` under position control: the same arithmetic as
+        :meth:`_settled` and :meth:`_integrate_position`, inlined. The emulator steps every
+        servo for every packet, so this loop is most of a robot's emulator's CPU."""
+        # The speed and acceleration limits hold for the whole step (registers change
+        # between steps): worked out once, not per substep.
+        vmax, amax = self.max_velocity, self.max_acceleration
+        remaining = dt
         while remaining > 1e-12:
-            if self._settled():
+            if not self.torque or self.blocked or (self.obstacle is not None and self.velocity == 0.0
+                                                   and self.pressing):
+                settled = True
+            else:
+                settled = self.velocity == 0.0 and self.position == float(self._goal)
+            if settled:
                 self.velocity = 0.0
                 self.acceleration = 0.0
-                break
+                return
             h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
-            integrate(h)
+            self._integrate_position(h, vmax, amax)
             remaining -= h
-        self._update_sensors(dt)
 
     def _settled(self) -> bool:
         if not self.torque or self.blocked or (self.pressing and self.velocity == 0.0):
@@ -295,49 +310,65 @@ class ServoMotion:
         self.position = bounded
 
     def _integrate_position(self, h: float, vmax: float, amax: float) -> None:
-        distance = self._goal - self.position
+        # min/max written as conditionals (the same results, -0.0 included): this runs
+        # for every servo and substep.
+        goal = self._goal
+        position, velocity = self.position, self.velocity
+        distance = goal - position
         # Fastest end-of-step speed that still lets the servo stop at the goal braking at
         # amax: the state after this step must lie on v^2 = 2 a d. (Aiming at sqrt(2 a d)
         # of the distance *before* the step brakes too late on a discrete grid.)
-        along = self.velocity if distance > 0 else -self.velocity  # speed towards the goal
+        along = velocity if distance > 0 else -velocity  # speed towards the goal
         rest = abs(distance) - 0.5 * along * h
         brake = 0.5 * (math.sqrt(amax * amax * h * h + 8.0 * amax * rest) - amax * h) if rest > 0 else 0.0
-        wanted = math.copysign(min(vmax, brake), distance)
-        dv = max(-amax * h, min(amax * h, wanted - self.velocity))
-        v_new = self.velocity + dv
-        new_pos = self.position + 0.5 * (self.velocity + v_new) * h
+        wanted = math.copysign(brake if brake < vmax else vmax, distance)
+        reach = amax * h
+        dv = wanted - velocity
+        dv = dv if dv < reach else reach
+        dv = dv if dv > -reach else -reach
+        v_new = velocity + dv
+        new_pos = position + 0.5 * (velocity + v_new) * h
         self.acceleration = dv / h
-        if (self._goal - new_pos) * distance <= 0.0:
+        if (goal - new_pos) * distance <= 0.0:
             # Arrived (or would pass it within this step): the position loop settles on it.
-            new_pos = float(self._goal)
+            new_pos = float(goal)
             v_new = 0.0
-        stopped = self._stopped_by_obstacle(new_pos)
-        if stopped != new_pos:  # hit the obstacle: the horn stops dead there
-            new_pos, v_new = stopped, 0.0
-            self.acceleration = 0.0
+        if self.obstacle is not None:
+            stopped = self._stopped_by_obstacle(new_pos)
+            if stopped != new_pos:  # hit the obstacle: the horn stops dead there
+                new_pos, v_new = stopped, 0.0
+                self.acceleration = 0.0
         self.velocity = v_new
         self.position = self._bound_horn(new_pos)
 
     def _update_sensors(self, dt: float) -> None:
+        # Runs after every step of every servo: the clamps are conditionals (the same
+        # results as min/max) and the motor's top speed is taken from __init__.
         rng = self._rng
-        if not self.torque:
+        torque = self.torque
+        if not torque:
             load = 0.0
-        elif self.blocked or self.pressing:
+        elif self.blocked or (self.obstacle is not None and self.pressing):
             load = self._stall_load()
         else:
-            top_v = self.model.max_speed_dps * self.units.ticks_per_deg
+            top_v = self._top_velocity
             top_a = top_v / MOTOR_RISE_S
-            friction = math.copysign(0.04, self.velocity) if self.velocity else 0.0
-            load = friction + 0.15 * self.velocity / top_v + 0.5 * self.acceleration / top_a
+            velocity = self.velocity
+            friction = math.copysign(0.04, velocity) if velocity else 0.0
+            load = friction + 0.15 * velocity / top_v + 0.5 * self.acceleration / top_a
             load += 0.3 * self._push
         self._push = 0.0
-        if self.torque:
+        if torque:
             load += rng.gauss(0.0, 0.004)
-        cap = max(0.0, min(1.0, self.torque_cap))
-        self.load = max(-cap, min(cap, load))
+        cap = self.torque_cap
+        cap = cap if cap < 1.0 else 1.0
+        cap = cap if cap > 0.0 else 0.0
+        load = load if load < cap else cap
+        load = load if load > -cap else -cap
+        self.load = load
         # Supply sags a little under load; the ADC reading is noisy.
-        self.voltage = self.supply_voltage - 0.4 * abs(self.load) + rng.gauss(0.0, 0.02)
-        rise = self.full_load_rise_c * self.load * self.load + (HOLDING_RISE_C if self.torque else 0.0)
+        self.voltage = self.supply_voltage - 0.4 * abs(load) + rng.gauss(0.0, 0.02)
+        rise = self.full_load_rise_c * load * load + (HOLDING_RISE_C if torque else 0.0)
         target = self.ambient_c + rise
         self.temperature += (target - self.temperature) * (1.0 - math.exp(-dt / self.thermal_tau_s))
 

@@ -353,7 +353,9 @@ class EmulatedBus:
             else:
                 self.traffic.instructions += 1
                 self.traffic.by_instruction[packet.instruction] += 1
-                request_len = self._request_size(packet)
+                # Only wire timing needs the request's length (encoding it again costs as
+                # much as a servo's share of the packet).
+                request_len = self._request_size(packet) if self.wire_timing else 0
             replies = self._firmware.handle(packet, listening)
             self._schedule(replies, arrived, request_len, host_baud or self.baudrate)
 
@@ -381,20 +383,28 @@ class EmulatedBus:
                 heapq.heappush(self._outbox, (due, self._seq, data))
 
     def _flush_due(self) -> None:
+        """Send the replies that are due. Those due by now go out in one write (a sync read's
+        six status packets: one syscall, not six), each still counted and logged on its own."""
         now = time.monotonic()
         fd = self._link.master_fd
+        due: list[bytes] = []
         while self._outbox and self._outbox[0][0] <= now:
-            _due, _seq, data = heapq.heappop(self._outbox)
-            if fd is None:
-                continue
-            try:
-                sent = os.write(fd, data)
-            except (BlockingIOError, OSError) as exc:
-                log.debug("emulated bus %s: reply lost: %s", self.name, exc)
-                continue
-            self.traffic.servo_bytes += sent
-            self.traffic.replies += 1
-            self.traffic.log.append(TrafficRecord(now, "servo", data[:sent]))
+            due.append(heapq.heappop(self._outbox)[2])
+        if fd is None or not due:
+            return
+        try:
+            sent = os.write(fd, due[0] if len(due) == 1 else b"".join(due))
+        except (BlockingIOError, OSError) as exc:
+            log.debug("emulated bus %s: %d repl%s lost: %s", self.name, len(due), "y" if len(due) == 1 else "ies", exc)
+            return
+        traffic = self.traffic
+        traffic.servo_bytes += sent
+        for data in due:
+            if sent <= 0:
+                break
+            traffic.replies += 1
+            traffic.log.append(TrafficRecord(now, "servo", data[:sent]))
+            sent -= len(data)
 
 
 def bus_summary(bus: EmulatedBus) -> str:

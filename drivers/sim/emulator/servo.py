@@ -125,6 +125,9 @@ class EmulatedServo:
         self.motion.set_limits(-math.inf, math.inf)
         self._indirect = self._indirect_map()
         self._has_offset = model.has("homing_offset")
+        # Looked up on every packet (the firmware's protection): the model's table is fixed.
+        self._has_temperature_limit = model.has("temperature_limit")
+        self._has_overload_registers = model.has("overload_torque") and model.has("protection_time")
         self._slot_cache: dict[tuple[int, int], list[tuple[int, int]]] = {}
         self._hardware_error = 0
         self._persistent_error = 0
@@ -208,7 +211,7 @@ class EmulatedServo:
         reboot or :meth:`clear_hardware_error`, and the physics sets them again if the
         cause is still there."""
         m = self.motion
-        limit = self._get_or("temperature_limit", 0)
+        limit = self._get("temperature_limit") if self._has_temperature_limit else 0
         hot = bool(limit) and m.temperature >= limit
         level, after = self._overload_rule()
         self._overloaded_for = self._overloaded_for + dt if m.torque and abs(m.load) >= level else 0.0
@@ -232,7 +235,7 @@ class EmulatedServo:
     def _overload_rule(self) -> tuple[float, float]:
         """(fraction of full load, seconds) that trip overload: Feetech's Overload Torque and
         Protection Time registers where the model has them, else the model's table."""
-        if self.model.has("overload_torque") and self.model.has("protection_time"):
+        if self._has_overload_registers:
             return self._get("overload_torque") / 100.0, self._get("protection_time") * 0.01
         return self.model.overload_load, self.model.overload_after_s
 
@@ -479,7 +482,12 @@ class EmulatedServo:
         self._store(self._reg(name), value)
 
     def _store(self, r: Register, value: int) -> None:
-        self.memory[r.address : r.end] = pack_raw(to_raw(r, value), r.size, self._order)
+        if type(value) is int and 0 <= value <= r.max_value and r.size != 4:
+            # What to_raw and pack_raw give for it, without their checks: every present
+            # value is stored on every read, every goal on every write.
+            self.memory[r.address : r.end] = value.to_bytes(r.size, self._order)
+        else:
+            self.memory[r.address : r.end] = pack_raw(to_raw(r, value), r.size, self._order)
         self._values[r.name] = value
 
     def _put_clamped(self, name: str, value: int) -> None:
