@@ -205,14 +205,14 @@ class ServoMotion:
     @property
     def max_velocity(self) -> float:
         """Speed limit now in ticks/s: model no-load speed, capped by profile velocity."""
-        top = self.model.max_speed_dps * self.units.ticks_per_deg
+        top = self._top_velocity
         if self.profile_velocity > 0:
             top = min(top, self.profile_velocity * self.units.velocity_dps * self.units.ticks_per_deg)
         return top
 
     @property
     def max_acceleration(self) -> float:
-        motor = self.model.max_speed_dps * self.units.ticks_per_deg / MOTOR_RISE_S
+        motor = self._top_velocity / MOTOR_RISE_S
         if self.profile_acceleration > 0:
             return min(motor, self.profile_acceleration * self.units.acceleration_dps2 * self.units.ticks_per_deg)
         return motor
@@ -220,7 +220,7 @@ class ServoMotion:
     @property
     def no_load_velocity(self) -> float:
         """Top speed of the motor in ticks/s."""
-        return self.model.max_speed_dps * self.units.ticks_per_deg
+        return self._top_velocity
 
     @property
     def moving(self) -> bool:

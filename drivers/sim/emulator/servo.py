@@ -127,6 +127,7 @@ class EmulatedServo:
         self._has_offset = model.has("homing_offset")
         # Looked up on every packet (the firmware's protection): the model's table is fixed.
         self._has_temperature_limit = model.has("temperature_limit")
+        self._has_baud = model.has("baud_rate")
         self._has_overload_registers = model.has("overload_torque") and model.has("protection_time")
         self._slot_cache: dict[tuple[int, int], list[tuple[int, int]]] = {}
         self._hardware_error = 0
@@ -139,6 +140,7 @@ class EmulatedServo:
         self._pinned: dict[str, int] = {}
         self._values: dict[str, int] = {}      # decoded register values, kept in step with memory
         self._touch_cache: dict[tuple[int, int], list[Register]] = {}
+        self._plain_cache: dict[tuple[int, int], tuple[Register, ...]] = {}
         self._build_readings()
         self._build_rules()
         self._time = clock_start
@@ -155,7 +157,7 @@ class EmulatedServo:
     @property
     def baudrate(self) -> int | None:
         """Rate the servo listens at, from its Baud Rate register."""
-        return self.model.baud_codes.get(self._get("baud_rate")) if self.model.has("baud_rate") else None
+        return self.model.baud_codes.get(self._get("baud_rate")) if self._has_baud else None
 
     @property
     def return_delay_s(self) -> float:
@@ -338,9 +340,50 @@ class EmulatedServo:
 
     def host_write(self, address: int, data: bytes) -> Outcome:
         """A Write (or the share of a Sync/Bulk Write) from the host."""
+        plain = self._plain_span(address, len(data))
+        if plain:
+            return self._plain_write(plain, address, bytes(data))
         outcome, staged = self._stage_host_write(address, bytes(data))
         if outcome is Outcome.OK and staged:
             self._commit(staged)
+        return outcome
+
+    def _plain_span(self, address: int, length: int) -> tuple[Register, ...]:
+        """The registers of a span every write to which :meth:`_stage_write` and
+        :meth:`_commit` treat alike whatever the servo's state: whole writable RAM registers,
+        no indirect data byte, no Lock or torque rule that could refuse them. Empty for any
+        other span. Cached per span: the host writes the same goal span every tick."""
+        found = self._plain_cache.get((address, length))
+        if found is None:
+            found = ()
+            end = address + length
+            touched = self._registers_in(address, length) if 0 <= address and 0 < length and \
+                end <= len(self.memory) else []
+            if touched and not self._indirect_slots(address, length) and all(
+                    r.writable and not r.eeprom and address <= r.address and r.end <= end
+                    and self._always_writable(r) for r in touched):
+                found = tuple(touched)
+            self._plain_cache[(address, length)] = found
+        return found
+
+    def _always_writable(self, r: Register) -> bool:
+        """:meth:`_eeprom_writable` is True for the RAM register ``r`` in every state."""
+        if self.family.eeprom_policy == "torque_off":
+            return r.name not in self._torque_off_only
+        return self.rules.lock_defers_saving or self.rules.lock_spares is None
+
+    def _plain_write(self, registers: tuple[Register, ...], address: int, data: bytes) -> Outcome:
+        """A write of a span :meth:`_plain_span` vouches for: the values, the firmware's
+        checks and the commit, as the general path does them."""
+        order = self._order
+        values = {r.name: from_raw(r, unpack_raw(data[r.address - address : r.end - address], order))
+                  for r in registers}
+        outcome = self._validate(values)
+        if outcome is Outcome.OK:
+            for r in registers:
+                self._store(r, values[r.name])
+            for name, value in values.items():
+                self._apply(name, value, from_host=True)
         return outcome
 
     def reg_write(self, address: int, data: bytes) -> Outcome:
@@ -433,9 +476,15 @@ class EmulatedServo:
             todo = [(r, fn, r.min_value, r.max_value) for r, fn in self._dynamic
                     if r.address < end and r.end > address]
             self._span_cache[(address, length)] = todo
+        pinned, values = self._pinned, self._values
         for r, fn, lo, hi in todo:
-            if r.name not in self._pinned:
-                self._store(r, max(lo, min(hi, fn())))
+            value = fn()
+            value = value if value < hi else hi
+            value = value if value > lo else lo
+            # An unchanged value is already in memory (every store goes through _store,
+            # which keeps _values in step): most readings repeat between two reads.
+            if values.get(r.name) != value and r.name not in pinned:
+                self._store(r, value)
 
     def _build_readings(self) -> None:
         """Register -> reading of the motion model, for the registers this model has."""
