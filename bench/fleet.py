@@ -71,6 +71,8 @@ SETTLE_S = 0.5       # after the last target, before the robots stop
 RUST_RUNTIME_THREADS = {"app", "acc", "tx", "rx", "net"}
 JOINTS = tuple(f"s{k}" for k in range(6))   # "s5" carries the sequence number (bench/loop.py)
 LAST = {name: 10.0 + 5.0 * k for k, name in enumerate(JOINTS)}   # the stream's last target
+# The run's phases, as the controller moves them on (a shared integer every robot reads).
+RUNNING, MEASURE, END, STOP = range(4)
 
 
 def free_tcp_port() -> int:
@@ -127,8 +129,8 @@ def emulator_pid() -> int | None:
 
 def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime: tuple[bool, bool],
               events: dict[str, Any], out: Any) -> None:
-    """One robot (child process): its emulator, its daemon, until ``events["stop"]``.
-    ``measure``/``end`` bound the CPU and lateness window; hands back what it measured.
+    """One robot (child process): its emulator, its daemon, until ``events["phase"]`` is
+    STOP. MEASURE/END bound the CPU and lateness window; hands back what it measured.
     ``realtime``: (the emulator, the daemon's loop) under SCHED_FIFO."""
     with tempfile.TemporaryDirectory(prefix=f"servoflow-fleet-{name}-") as tmp:
         config = robot_config(name, rate, state_hz, Path(tmp), zenoh_port)
@@ -150,10 +152,15 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
                 assert daemon.loop is not None
                 return daemon_cpu_seconds(daemon.loop), process_cpu_seconds(emu) if emu else math.nan
 
+            phase = events["phase"]
+
             def on_tick() -> None:
+                # The phase is a shared integer: an Event's is_set takes a lock (semaphore
+                # calls) and two of them a tick were charged to the daemon's loop.
                 loop = daemon.loop
                 assert loop is not None and loop.scheduler is not None
-                if events["stop"].is_set():     # after "end", or a failed run
+                now = phase.value
+                if now >= STOP:     # after "end", or a failed run
                     traces.extend(w.take_trace() for w in loop.workers.values())
                     daemon.request_stop("bench done")
                 elif "start" not in marks:
@@ -161,12 +168,12 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
                     for w in loop.workers.values():
                         w.enable_trace(100_000)
                     events["ready"].set()
-                elif "measure" not in marks and events["measure"].is_set():
+                elif "measure" not in marks and now >= MEASURE:
                     marks["measure"] = time.monotonic()
                     marks["cpu"], marks["emu"] = cpu()
                     threads[0] = thread_cpu_seconds()
                     loop.scheduler.lateness_stats.reset()
-                elif "measure" in marks and "end" not in marks and events["end"].is_set():
+                elif "measure" in marks and "end" not in marks and now >= END:
                     marks["end"] = time.monotonic()
                     marks["cpu_end"], marks["emu_end"] = cpu()
                     threads[1] = thread_cpu_seconds()
@@ -305,7 +312,8 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
     ctx = multiprocessing.get_context("spawn")
     names = [f"robot{i + 1}" for i in range(n)]
     ports = [free_tcp_port() for _ in names]
-    events = {k: ctx.Event() for k in ("ready", "measure", "end", "stop")}
+    phase = ctx.RawValue("i", RUNNING)
+    events: dict[str, Any] = {"phase": phase}
     procs, pipes = [], []
     load_before = os.getloadavg()[0]
     controller = Controller(names, ports)
@@ -327,17 +335,17 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
 
         def on_measure() -> None:
             marks["from"], marks["cpu"] = time.monotonic(), time.process_time()
-            events["measure"].set()
+            phase.value = MEASURE
 
         sent = controller.stream(seconds, on_measure)
         marks["to"] = time.monotonic()
-        events["end"].set()
+        phase.value = END
         marks["cpu_end"] = time.process_time()
         time.sleep(SETTLE_S)
-        events["stop"].set()
+        phase.value = STOP
         results = [p.recv() if p.poll(60.0) else None for p in pipes]
     finally:
-        events["stop"].set()
+        phase.value = STOP
         controller.close()
         for proc in procs:
             proc.join(30.0)

@@ -424,9 +424,10 @@ class BusWorker:
     def _write(self, stamp: float) -> None:
         goal_map = self._goal_map
         goal_map.clear()
-        for k, servo_id in enumerate(self.ids):
-            if self._active[k]:
-                goal_map[servo_id] = int(self._goals[k])
+        # Python lists: indexing the arrays element by element makes a numpy scalar each time.
+        for servo_id, goal, active in zip(self.ids, self._goals.tolist(), self._active.tolist()):
+            if active:
+                goal_map[servo_id] = goal
         if not goal_map:
             return
         t0 = self.clock()
