@@ -439,7 +439,9 @@ class ControlLoop:
         changed = snap.target_changed
         # Clamp to limits (wrapping joints keep any angle); the inbox already refused
         # values beyond one turn outside the limits.
-        np.clip(snap.targets, self.limits.clip_lo, self.limits.clip_hi, out=self._clipped_targets)
+        # np.clip's Python wrapper costs more than the clipping (limits.clip): the bare ufuncs
+        np.maximum(snap.targets, self.limits.clip_lo, out=self._clipped_targets)
+        np.minimum(self._clipped_targets, self.limits.clip_hi, out=self._clipped_targets)
         np.copyto(self.target, self._clipped_targets, where=changed)
         np.copyto(self.target_at, snap.target_received, where=changed)
         np.copyto(self.target_velocity, snap.velocities, where=snap.velocity_changed)
@@ -573,7 +575,7 @@ class ControlLoop:
                 self._fresh.take(idx, out=plan.fresh)
                 if plan.fresh.any():
                     self.target_at.take(idx, out=plan.received)
-                    stamp = float(np.max(plan.received, where=plan.fresh, initial=-math.inf))
+                    stamp = float(np.maximum.reduce(plan.received, where=plan.fresh, initial=-math.inf))
             worker = self.workers[plan.name]
             worker.mailbox.post(plan.goals, plan.active, stamp, now, quiet)
             if not self.threaded:
