@@ -599,6 +599,12 @@ class ControlLoop:
         self.gc.maybe_collect(now, sched.slack())
 
     # -- status (any thread) ----------------------------------------------------------------------
+    @property
+    def workers_in_processes(self) -> bool:
+        """Whether a bus worker runs in a process of its own (the others share this
+        interpreter's lock with the loop thread)."""
+        return bool(self._process_workers)
+
     def present_angles(self) -> np.ndarray:
         return present_angles(self)
 

@@ -312,7 +312,12 @@ class StateFeed:
                 due.append(sub)
         if due is None:
             return
-        with self._below_workers():
+        # Below the bus workers' priority only where one runs in a process of its own: a
+        # worker thread needs the interpreter lock this thread holds, so it cannot go first
+        # anyway, and lowering and restoring the priority cost two system calls and a
+        # preemption by that thread per state (about 15 us a tick at 200 Hz, 50 Hz states).
+        lower = getattr(self._loop, "workers_in_processes", True)
+        with self._below_workers() if lower else nullcontext():
             snap = self._snapshot(now, tuple(due))
             if snap is None:
                 return
