@@ -33,12 +33,10 @@ or CAP_SYS_NICE), as bench/loop.py's does: they stand in for servos, which answe
 own CPU; on a loaded 2-core host an emulator preempted past the driver's reply timeout would
 otherwise fail the daemon's start. The daemons keep normal scheduling unless ``--realtime``
 (then their loop threads get SCHED_FIFO as ``daemon.realtime_priority`` gives them);
-``--no-realtime`` keeps the emulators normal too. ``--pin`` runs each robot (its daemon and
-its emulator) on one CPU, the robots dealt out over the CPUs in turn, as a ``CPUAffinity=``
-per robot service would; the controller stays free. The load average before and after each
+``--no-realtime`` keeps the emulators normal too. The load average before and after each
 run is printed with the figures.
 
-    .venv/bin/python bench/fleet.py [--robots 1,4,8] [--seconds 5] [--rate 200] [--realtime] [--pin]
+    .venv/bin/python bench/fleet.py [--robots 1,4,8] [--seconds 5] [--rate 200] [--realtime]
 """
 from __future__ import annotations
 
@@ -130,13 +128,10 @@ def emulator_pid() -> int | None:
 
 
 def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime: tuple[bool, bool],
-              events: dict[str, Any], out: Any, cpu: int | None = None) -> None:
+              events: dict[str, Any], out: Any) -> None:
     """One robot (child process): its emulator, its daemon, until ``events["phase"]`` is
     STOP. MEASURE/END bound the CPU and lateness window; hands back what it measured.
-    ``realtime``: (the emulator, the daemon's loop) under SCHED_FIFO. ``cpu``: the one CPU
-    this robot's processes run on (its emulator inherits it), None: any."""
-    if cpu is not None:
-        os.sched_setaffinity(0, {cpu})
+    ``realtime``: (the emulator, the daemon's loop) under SCHED_FIFO."""
     with tempfile.TemporaryDirectory(prefix=f"servoflow-fleet-{name}-") as tmp:
         config = robot_config(name, rate, state_hz, Path(tmp), zenoh_port)
         with EmulatorProcess(config):
@@ -164,8 +159,8 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
                 # calls) and two of them a tick were charged to the daemon's loop.
                 loop = daemon.loop
                 assert loop is not None and loop.scheduler is not None
-                now = phase.value
-                if now >= STOP:     # after "end", or a failed run
+                stage = phase.value
+                if stage >= STOP:     # after "end", or a failed run
                     traces.extend(w.take_trace() for w in loop.workers.values())
                     daemon.request_stop("bench done")
                 elif "start" not in marks:
@@ -173,12 +168,12 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
                     for w in loop.workers.values():
                         w.enable_trace(100_000)
                     events["ready"].set()
-                elif "measure" not in marks and now >= MEASURE:
+                elif "measure" not in marks and stage >= MEASURE:
                     marks["measure"] = time.monotonic()
                     marks["cpu"], marks["emu"] = cpu()
                     threads[0] = thread_cpu_seconds()
                     loop.scheduler.lateness_stats.reset()
-                elif "measure" in marks and "end" not in marks and now >= END:
+                elif "measure" in marks and "end" not in marks and stage >= END:
                     marks["end"] = time.monotonic()
                     marks["cpu_end"], marks["emu_end"] = cpu()
                     threads[1] = thread_cpu_seconds()
@@ -312,8 +307,8 @@ def robot_row(name: str, sent: list[float], result: dict[str, Any], ages: list[f
         float(np.percentile(measured, 99)) * 1e3 if measured else None, result["threads"])
 
 
-def run_fleet(n: int, rate: float, state_hz: float, seconds: float, realtime: tuple[bool, bool],
-              pin: bool = False) -> tuple[list[RobotRow], dict[str, float]]:
+def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
+              realtime: tuple[bool, bool]) -> tuple[list[RobotRow], dict[str, float]]:
     ctx = multiprocessing.get_context("spawn")
     names = [f"robot{i + 1}" for i in range(n)]
     ports = [free_tcp_port() for _ in names]
@@ -323,13 +318,11 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float, realtime: tu
     load_before = os.getloadavg()[0]
     controller = Controller(names, ports)
     try:
-        cpus = sorted(os.sched_getaffinity(0))
-        for index, (name, port) in enumerate(zip(names, ports)):
+        for name, port in zip(names, ports):
             mine, theirs = ctx.Pipe(duplex=False)
             ready = ctx.Event()
             proc = ctx.Process(target=run_robot, name=f"servoflow-fleet-{name}",
-                               args=(name, rate, state_hz, port, realtime, dict(events, ready=ready), theirs,
-                                     cpus[index % len(cpus)] if pin else None))
+                               args=(name, rate, state_hz, port, realtime, dict(events, ready=ready), theirs))
             proc.start()
             procs.append(proc)
             pipes.append(mine)
@@ -415,17 +408,14 @@ def main() -> None:
     p.add_argument("--state-hz", type=float, default=50.0, help="each daemon's state publication rate")
     p.add_argument("--realtime", action="store_true", help="the daemons' loops under SCHED_FIFO too")
     p.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO at all, not even the emulators")
-    p.add_argument("--pin", action="store_true",
-                   help="each robot (its daemon and its emulator) on one CPU, the robots dealt out in turn")
     args = p.parse_args()
     realtime = (not args.no_realtime, args.realtime and not args.no_realtime)
     print(f"fleet over Zenoh on loopback: {SEND_HZ:g} Hz targets to every robot, {args.rate:g} Hz loops, "
           f"states at {args.state_hz:g} Hz, {args.seconds:g} s measured; {os.cpu_count()} CPUs; "
-          f"SCHED_FIFO: emulators {'yes' if realtime[0] else 'no'}, daemons {'yes' if realtime[1] else 'no'}; "
-          f"robots pinned to a CPU each: {'yes' if args.pin else 'no'}",
+          f"SCHED_FIFO: emulators {'yes' if realtime[0] else 'no'}, daemons {'yes' if realtime[1] else 'no'}",
           flush=True)
     for n in (int(x) for x in args.robots.split(",")):
-        rows, extra = run_fleet(n, args.rate, args.state_hz, args.seconds, realtime, args.pin)
+        rows, extra = run_fleet(n, args.rate, args.state_hz, args.seconds, realtime)
         print("\n".join(["", *report(n, args.rate, rows, extra)]), flush=True)
 
 
