@@ -361,6 +361,59 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
                   "load_before": load_before, "load_after": os.getloadavg()[0]}
 
 
+def emulator_cost(ticks: int = 4000, repeat: int = 5) -> tuple[float, int]:
+    """CPU time of the emulator's serving thread per packet of one robot's bus traffic, as
+    the daemon sends it at a 200 Hz loop: a goal Sync Write every tick (a sine per servo), a
+    feedback Sync Read (position, velocity, load) every 4th and a status read every 33rd,
+    through the pty, on a simulated clock that moves 5 ms a tick, so each packet steps the
+    physics as far as on the robot. Best of ``repeat`` runs (microseconds), and the packets
+    per run."""
+    import tty
+
+    from servoflow.drivers.sim.emulator import EmulatedBus
+    from servoflow.drivers.wire import wire_dxl1
+
+    ids = [k + 1 for k in range(len(JOINTS))]
+    goals = wire_dxl1.SyncWriteEncoder(42, 2, ids)
+    feedback = wire_dxl1.sync_read(56, 8, ids)
+    best, packets = math.inf, 0
+    for _ in range(repeat):
+        now = [100.0]
+        with EmulatedBus("feetech-sts", [(i, "STS3215") for i in ids], any_baud=True,
+                         clock=lambda: now[0]) as bus:
+            fd = os.open(bus.port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+            try:
+                tty.setraw(fd)
+                serving = next(t for t in threading.enumerate() if t.name == f"emulated-bus-{bus.name}")
+                assert serving.ident is not None
+                clock_id = time.pthread_getcpuclockid(serving.ident)
+                packets, cpu = 0, 0.0
+                for k in range(ticks):
+                    now[0] += 0.005
+                    wave = [round(2048 + 300 * math.sin(math.pi * 0.005 * k + i)) for i in ids]
+                    sent = [goals.encode(wave)]
+                    if k % 4 == 0:
+                        sent.append(feedback)
+                    if k % 33 == 0:
+                        sent.append(wire_dxl1.encode_instruction(ids[k % len(ids)], wire_dxl1.P1Inst.READ,
+                                                                 bytes([65, 1])))
+                    for packet in sent:
+                        c0 = time.clock_gettime(clock_id)
+                        os.write(fd, packet)
+                        bus.settle()
+                        cpu += time.clock_gettime(clock_id) - c0
+                        packets += 1
+                        try:
+                            while os.read(fd, 4096):
+                                pass
+                        except BlockingIOError:
+                            pass
+            finally:
+                os.close(fd)
+        best = min(best, 1e6 * cpu / packets)
+    return best, packets
+
+
 def fmt(v: float | None, spec: str = ".2f") -> str:
     return "-" if v is None else format(v, spec)
 
@@ -408,7 +461,14 @@ def main() -> None:
     p.add_argument("--state-hz", type=float, default=50.0, help="each daemon's state publication rate")
     p.add_argument("--realtime", action="store_true", help="the daemons' loops under SCHED_FIFO too")
     p.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO at all, not even the emulators")
+    p.add_argument("--emulator-cost", action="store_true",
+                   help="only the emulator's CPU per packet of one robot's traffic (see emulator_cost)")
     args = p.parse_args()
+    if args.emulator_cost:
+        us, packets = emulator_cost()
+        print(f"emulator: {us:.1f} us of CPU per packet (best of 5 runs of {packets} packets: "
+              f"{len(JOINTS)} STS3215, 200 goal sync writes/s, 50 feedback reads/s, 6 status reads/s)")
+        return
     realtime = (not args.no_realtime, args.realtime and not args.no_realtime)
     print(f"fleet over Zenoh on loopback: {SEND_HZ:g} Hz targets to every robot, {args.rate:g} Hz loops, "
           f"states at {args.state_hz:g} Hz, {args.seconds:g} s measured; {os.cpu_count()} CPUs; "
