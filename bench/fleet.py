@@ -37,6 +37,7 @@ otherwise fail the daemon's start. The daemons keep normal scheduling unless ``-
 run is printed with the figures.
 
     .venv/bin/python bench/fleet.py [--robots 1,4,8] [--seconds 5] [--rate 200] [--realtime]
+    .venv/bin/python bench/fleet.py --emulator-cost     # the emulator's CPU per packet alone
 """
 from __future__ import annotations
 
@@ -228,9 +229,13 @@ class Controller:
         if ages is not None and stamp is not None:
             ages.append(now - stamp)
 
-    def stream(self, seconds: float, on_measure: Callable[[], None]) -> dict[str, list[float]]:
+    def stream(self, seconds: float, on_measure: Callable[[], None],
+               on_end: Callable[[], None]) -> dict[str, list[float]]:
         """Targets at SEND_HZ for WARMUP_S + ``seconds``, then the last one; the send time
-        of each by robot (index = sequence number, the last one at the end)."""
+        of each by robot (index = sequence number, the last one at the end). ``on_end``
+        runs right after the stream's puts, a period before the last one: the robots take
+        their end-of-window readings (a /proc read per thread) before it is on its way,
+        not in the tick that should carry it."""
         sent: dict[str, list[float]] = {n: [] for n in self.names}
         period, t0, k = 1.0 / SEND_HZ, time.monotonic(), 0
         total = int((WARMUP_S + seconds) * SEND_HZ)
@@ -245,6 +250,8 @@ class Controller:
                 sent[n].append(time.monotonic())
                 pub.put(payload)
             k += 1
+            if k == total:
+                on_end()
             time.sleep(max(0.0, t0 + k * period - time.monotonic()))
         last = dict(LAST, **{JOINTS[-1]: seq_value(k)})
         payload = json.dumps({"targets": last}).encode()
@@ -337,10 +344,12 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
             marks["from"], marks["cpu"] = time.monotonic(), time.process_time()
             phase.value = MEASURE
 
-        sent = controller.stream(seconds, on_measure)
-        marks["to"] = time.monotonic()
-        phase.value = END
-        marks["cpu_end"] = time.process_time()
+        def on_end() -> None:
+            marks["to"] = time.monotonic()
+            phase.value = END
+            marks["cpu_end"] = time.process_time()
+
+        sent = controller.stream(seconds, on_measure, on_end)
         time.sleep(SETTLE_S)
         phase.value = STOP
         results = [p.recv() if p.poll(60.0) else None for p in pipes]
