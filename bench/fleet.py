@@ -232,16 +232,15 @@ class Controller:
     def stream(self, seconds: float, on_measure: Callable[[], None],
                on_end: Callable[[], None]) -> dict[str, list[float]]:
         """Targets at SEND_HZ for WARMUP_S + ``seconds``, then the last one; the send time
-        of each by robot (index = sequence number, the last one at the end). ``on_end``
-        runs right after the stream's puts, a period before the last one: the robots take
-        their end-of-window readings (a /proc read per thread) before it is on its way,
-        not in the tick that should carry it."""
+        of each by robot (index = sequence number, the last one at the end). ``on_measure``
+        runs a period before the first measured put, ``on_end`` right after the last one, a
+        period before the last target: the robots take their readings at both ends of the
+        window (a /proc read per thread, on the loop thread) while no target that counts
+        is on its way."""
         sent: dict[str, list[float]] = {n: [] for n in self.names}
         period, t0, k = 1.0 / SEND_HZ, time.monotonic(), 0
         total = int((WARMUP_S + seconds) * SEND_HZ)
         while k < total:
-            if k == int(WARMUP_S * SEND_HZ):
-                on_measure()
             t = k * period
             targets = {j: round(30.0 * math.sin(2 * math.pi * 0.5 * t + i), 3) for i, j in enumerate(JOINTS)}
             targets[JOINTS[-1]] = seq_value(k)
@@ -250,6 +249,8 @@ class Controller:
                 sent[n].append(time.monotonic())
                 pub.put(payload)
             k += 1
+            if k == int(WARMUP_S * SEND_HZ):
+                on_measure()
             if k == total:
                 on_end()
             time.sleep(max(0.0, t0 + k * period - time.monotonic()))
