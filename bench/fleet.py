@@ -37,6 +37,7 @@ otherwise fail the daemon's start. The daemons keep normal scheduling unless ``-
 run is printed with the figures.
 
     .venv/bin/python bench/fleet.py [--robots 1,4,8] [--seconds 5] [--rate 200] [--realtime]
+    .venv/bin/python bench/fleet.py --emulator-cost     # the emulator's CPU per packet alone
 """
 from __future__ import annotations
 
@@ -71,6 +72,8 @@ SETTLE_S = 0.5       # after the last target, before the robots stop
 RUST_RUNTIME_THREADS = {"app", "acc", "tx", "rx", "net"}
 JOINTS = tuple(f"s{k}" for k in range(6))   # "s5" carries the sequence number (bench/loop.py)
 LAST = {name: 10.0 + 5.0 * k for k, name in enumerate(JOINTS)}   # the stream's last target
+# The run's phases, as the controller moves them on (a shared integer every robot reads).
+RUNNING, MEASURE, END, STOP = range(4)
 
 
 def free_tcp_port() -> int:
@@ -127,8 +130,8 @@ def emulator_pid() -> int | None:
 
 def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime: tuple[bool, bool],
               events: dict[str, Any], out: Any) -> None:
-    """One robot (child process): its emulator, its daemon, until ``events["stop"]``.
-    ``measure``/``end`` bound the CPU and lateness window; hands back what it measured.
+    """One robot (child process): its emulator, its daemon, until ``events["phase"]`` is
+    STOP. MEASURE/END bound the CPU and lateness window; hands back what it measured.
     ``realtime``: (the emulator, the daemon's loop) under SCHED_FIFO."""
     with tempfile.TemporaryDirectory(prefix=f"servoflow-fleet-{name}-") as tmp:
         config = robot_config(name, rate, state_hz, Path(tmp), zenoh_port)
@@ -150,10 +153,15 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
                 assert daemon.loop is not None
                 return daemon_cpu_seconds(daemon.loop), process_cpu_seconds(emu) if emu else math.nan
 
+            phase = events["phase"]
+
             def on_tick() -> None:
+                # The phase is a shared integer: an Event's is_set takes a lock (semaphore
+                # calls) and two of them a tick were charged to the daemon's loop.
                 loop = daemon.loop
                 assert loop is not None and loop.scheduler is not None
-                if events["stop"].is_set():     # after "end", or a failed run
+                stage = phase.value
+                if stage >= STOP:     # after "end", or a failed run
                     traces.extend(w.take_trace() for w in loop.workers.values())
                     daemon.request_stop("bench done")
                 elif "start" not in marks:
@@ -161,12 +169,12 @@ def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime
                     for w in loop.workers.values():
                         w.enable_trace(100_000)
                     events["ready"].set()
-                elif "measure" not in marks and events["measure"].is_set():
+                elif "measure" not in marks and stage >= MEASURE:
                     marks["measure"] = time.monotonic()
                     marks["cpu"], marks["emu"] = cpu()
                     threads[0] = thread_cpu_seconds()
                     loop.scheduler.lateness_stats.reset()
-                elif "measure" in marks and "end" not in marks and events["end"].is_set():
+                elif "measure" in marks and "end" not in marks and stage >= END:
                     marks["end"] = time.monotonic()
                     marks["cpu_end"], marks["emu_end"] = cpu()
                     threads[1] = thread_cpu_seconds()
@@ -221,15 +229,18 @@ class Controller:
         if ages is not None and stamp is not None:
             ages.append(now - stamp)
 
-    def stream(self, seconds: float, on_measure: Callable[[], None]) -> dict[str, list[float]]:
+    def stream(self, seconds: float, on_measure: Callable[[], None],
+               on_end: Callable[[], None]) -> dict[str, list[float]]:
         """Targets at SEND_HZ for WARMUP_S + ``seconds``, then the last one; the send time
-        of each by robot (index = sequence number, the last one at the end)."""
+        of each by robot (index = sequence number, the last one at the end). ``on_measure``
+        runs a period before the first measured put, ``on_end`` right after the last one, a
+        period before the last target: the robots take their readings at both ends of the
+        window (a /proc read per thread, on the loop thread) while no target that counts
+        is on its way."""
         sent: dict[str, list[float]] = {n: [] for n in self.names}
         period, t0, k = 1.0 / SEND_HZ, time.monotonic(), 0
         total = int((WARMUP_S + seconds) * SEND_HZ)
         while k < total:
-            if k == int(WARMUP_S * SEND_HZ):
-                on_measure()
             t = k * period
             targets = {j: round(30.0 * math.sin(2 * math.pi * 0.5 * t + i), 3) for i, j in enumerate(JOINTS)}
             targets[JOINTS[-1]] = seq_value(k)
@@ -238,6 +249,10 @@ class Controller:
                 sent[n].append(time.monotonic())
                 pub.put(payload)
             k += 1
+            if k == int(WARMUP_S * SEND_HZ):
+                on_measure()
+            if k == total:
+                on_end()
             time.sleep(max(0.0, t0 + k * period - time.monotonic()))
         last = dict(LAST, **{JOINTS[-1]: seq_value(k)})
         payload = json.dumps({"targets": last}).encode()
@@ -305,7 +320,8 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
     ctx = multiprocessing.get_context("spawn")
     names = [f"robot{i + 1}" for i in range(n)]
     ports = [free_tcp_port() for _ in names]
-    events = {k: ctx.Event() for k in ("ready", "measure", "end", "stop")}
+    phase = ctx.RawValue("i", RUNNING)
+    events: dict[str, Any] = {"phase": phase}
     procs, pipes = [], []
     load_before = os.getloadavg()[0]
     controller = Controller(names, ports)
@@ -327,17 +343,19 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
 
         def on_measure() -> None:
             marks["from"], marks["cpu"] = time.monotonic(), time.process_time()
-            events["measure"].set()
+            phase.value = MEASURE
 
-        sent = controller.stream(seconds, on_measure)
-        marks["to"] = time.monotonic()
-        events["end"].set()
-        marks["cpu_end"] = time.process_time()
+        def on_end() -> None:
+            marks["to"] = time.monotonic()
+            phase.value = END
+            marks["cpu_end"] = time.process_time()
+
+        sent = controller.stream(seconds, on_measure, on_end)
         time.sleep(SETTLE_S)
-        events["stop"].set()
+        phase.value = STOP
         results = [p.recv() if p.poll(60.0) else None for p in pipes]
     finally:
-        events["stop"].set()
+        phase.value = STOP
         controller.close()
         for proc in procs:
             proc.join(30.0)
@@ -351,6 +369,59 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
     wall = marks["to"] - marks["from"]
     return rows, {"controller_cpu_pct": 100.0 * (marks["cpu_end"] - marks["cpu"]) / wall,
                   "load_before": load_before, "load_after": os.getloadavg()[0]}
+
+
+def emulator_cost(ticks: int = 4000, repeat: int = 5) -> tuple[float, int]:
+    """CPU time of the emulator's serving thread per packet of one robot's bus traffic, as
+    the daemon sends it at a 200 Hz loop: a goal Sync Write every tick (a sine per servo), a
+    feedback Sync Read (position, velocity, load) every 4th and a status read every 33rd,
+    through the pty, on a simulated clock that moves 5 ms a tick, so each packet steps the
+    physics as far as on the robot. Best of ``repeat`` runs (microseconds), and the packets
+    per run."""
+    import tty
+
+    from servoflow.drivers.sim.emulator import EmulatedBus
+    from servoflow.drivers.wire import wire_dxl1
+
+    ids = [k + 1 for k in range(len(JOINTS))]
+    goals = wire_dxl1.SyncWriteEncoder(42, 2, ids)
+    feedback = wire_dxl1.sync_read(56, 8, ids)
+    best, packets = math.inf, 0
+    for _ in range(repeat):
+        now = [100.0]
+        with EmulatedBus("feetech-sts", [(i, "STS3215") for i in ids], any_baud=True,
+                         clock=lambda: now[0]) as bus:
+            fd = os.open(bus.port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+            try:
+                tty.setraw(fd)
+                serving = next(t for t in threading.enumerate() if t.name == f"emulated-bus-{bus.name}")
+                assert serving.ident is not None
+                clock_id = time.pthread_getcpuclockid(serving.ident)
+                packets, cpu = 0, 0.0
+                for k in range(ticks):
+                    now[0] += 0.005
+                    wave = [round(2048 + 300 * math.sin(math.pi * 0.005 * k + i)) for i in ids]
+                    sent = [goals.encode(wave)]
+                    if k % 4 == 0:
+                        sent.append(feedback)
+                    if k % 33 == 0:
+                        sent.append(wire_dxl1.encode_instruction(ids[k % len(ids)], wire_dxl1.P1Inst.READ,
+                                                                 bytes([65, 1])))
+                    for packet in sent:
+                        c0 = time.clock_gettime(clock_id)
+                        os.write(fd, packet)
+                        bus.settle()
+                        cpu += time.clock_gettime(clock_id) - c0
+                        packets += 1
+                        try:
+                            while os.read(fd, 4096):
+                                pass
+                        except BlockingIOError:
+                            pass
+            finally:
+                os.close(fd)
+        best = min(best, 1e6 * cpu / packets)
+    return best, packets
 
 
 def fmt(v: float | None, spec: str = ".2f") -> str:
@@ -400,7 +471,14 @@ def main() -> None:
     p.add_argument("--state-hz", type=float, default=50.0, help="each daemon's state publication rate")
     p.add_argument("--realtime", action="store_true", help="the daemons' loops under SCHED_FIFO too")
     p.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO at all, not even the emulators")
+    p.add_argument("--emulator-cost", action="store_true",
+                   help="only the emulator's CPU per packet of one robot's traffic (see emulator_cost)")
     args = p.parse_args()
+    if args.emulator_cost:
+        us, packets = emulator_cost()
+        print(f"emulator: {us:.1f} us of CPU per packet (best of 5 runs of {packets} packets: "
+              f"{len(JOINTS)} STS3215, 200 goal sync writes/s, 50 feedback reads/s, 6 status reads/s)")
+        return
     realtime = (not args.no_realtime, args.realtime and not args.no_realtime)
     print(f"fleet over Zenoh on loopback: {SEND_HZ:g} Hz targets to every robot, {args.rate:g} Hz loops, "
           f"states at {args.state_hz:g} Hz, {args.seconds:g} s measured; {os.cpu_count()} CPUs; "
