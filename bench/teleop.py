@@ -260,6 +260,7 @@ class Result:
     rms: float
     lag_rms: float
     late: float = math.nan      # share of leader readings that waited over half a period for a tick
+    reads: str = ""             # the leader worker's reads: per second, duration p50/p99/max
 
 
 def pooled(runs: list[Result]) -> Result:
@@ -269,7 +270,7 @@ def pooled(runs: list[Result]) -> Result:
     first = runs[0]
     return Result(first.label, first.period, np.concatenate([r.latencies for r in runs]),
                   float(np.median([r.jerk for r in runs])), float(np.median([r.rms for r in runs])),
-                  first.lag_rms, float(np.mean([r.late for r in runs])))
+                  first.lag_rms, float(np.mean([r.late for r in runs])), "; ".join(r.reads for r in runs))
 
 
 def tracking(t: np.ndarray, commanded: np.ndarray, t0: float) -> float:
@@ -329,6 +330,10 @@ def late_share(reads: list[tuple[float, dict[int, int]]], ticks: np.ndarray, per
     i = np.searchsorted(ticks, at)
     ok = i < len(ticks)
     waits = ticks[i[ok]] - at[ok]
+    missed = period - waits[waits > period / 2]
+    if missed.size:
+        print(f"    missed their tick by (ms): p50 {np.percentile(missed, 50) * 1e3:.3f}, "
+              f"p90 {np.percentile(missed, 90) * 1e3:.3f}, max {missed.max() * 1e3:.3f}", flush=True)
     return float(np.mean(waits > period / 2)) if len(waits) else math.nan
 
 
@@ -408,7 +413,14 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
                     loop.tick()
                 h.stop()
                 writes = worker.take_trace()
-                kind = "process" if isinstance(leaders.buses[0].worker, LeaderProcessWorker) else "thread"
+                reader = leaders.buses[0].worker
+                kind = "process" if isinstance(reader, LeaderProcessWorker) else "thread"
+                took = reader.read_time.summary()
+                read_stats = (f"{reader.rate:.0f}/s, {took.p50 * 1e3:.2f}/{took.p99 * 1e3:.2f}/"
+                              f"{took.max * 1e3:.2f} ms")
+                if kind == "process":
+                    read_stats += (f", ticks that waited for their reading: got it {reader.late_taken}, "
+                                   f"in vain {reader.late_missed}")
             finally:
                 daemon.shutdown()
     t = np.array([x[0] for x in ticks])
@@ -417,7 +429,7 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
     lat = latencies(h.steps, reads, writes, write_wire_s())
     return Result(f"servoflow {rate:g} Hz (leader {kind})", 1.0 / rate, lat, peak_jerk(t[keep], y[keep]),
                   tracking(t[keep], y[keep], h.t0), designed_lag(rate, seconds, smoothing),
-                  late_share([r for r in reads if r[0] > h.t0 + WARMUP_S], t, 1.0 / rate))
+                  late_share([r for r in reads if r[0] > h.t0 + WARMUP_S], t, 1.0 / rate), read_stats)
 
 
 def run_plain(seconds: float, return_delay_us: int) -> Result:
@@ -589,7 +601,8 @@ def main(argv: list[str] | None = None) -> int:
         seen, rest = r.latencies[:, 1], r.latencies[:, 0] - r.latencies[:, 1]
         print(f"  {r.label}: {np.percentile(seen, 50) * 1e3:.2f} / {np.percentile(seen, 99) * 1e3:.2f}; "
               f"{np.percentile(rest, 50) * 1e3:.2f} / {np.percentile(rest, 99) * 1e3:.2f}"
-              + (f"; readings that waited over half a period for their tick: {r.late * 100:.1f} %"
+              + (f"; readings that waited over half a period for their tick: {r.late * 100:.1f} %; "
+                 f"leader reads (per second, duration p50/p99/max) {r.reads}"
                  if r is not plain else ""))
     smoothing = (f"leader smoothing {args.smoothing:g} s (critically damped prefilter)" if args.smoothing > 0
                  else "no leader smoothing")

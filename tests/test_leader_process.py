@@ -147,6 +147,9 @@ def test_a_reading_that_breaks_the_mapping_does_not_stop_the_loop(halves: Halves
 
     leaders = LeaderInput.__new__(LeaderInput)      # only what poll uses
     leaders._processes = (halves.parent,)
+    leaders._waits = (True,)
+    leaders.late_wait = 0.0005
+    leaders.clock = lambda: 100.0
     leaders.poll_errors = 0
 
     def broken(pos: Any, at: float) -> None:
@@ -156,3 +159,60 @@ def test_a_reading_that_breaks_the_mapping_does_not_stop_the_loop(halves: Halves
     halves.child.cycle()
     leaders.poll()
     assert leaders.poll_errors == 1
+
+
+def test_a_tick_waits_once_for_a_late_reading_and_takes_it(halves: Halves) -> None:
+    child, parent = halves.child, halves.parent
+    child.cycle()
+    parent.poll(wait=5.0)                  # queued already: taken, no waiting
+    assert len(halves.readings) == 1 and parent.late_taken == parent.late_missed == 0
+    drain = parent._drain
+    calls = []
+
+    def late(*args: Any) -> bool:
+        got = drain()
+        calls.append(got)
+        if len(calls) == 1:
+            child.cycle()                  # the reading comes just after the tick looked
+        return got
+
+    parent._drain = late                   # type: ignore[method-assign]
+    parent.poll(wait=5.0)
+    assert calls == [False, True] and len(halves.readings) == 2
+    assert parent.late_taken == 1 and parent.late_missed == 0
+
+
+def test_a_silent_child_costs_the_loop_one_wait_not_one_a_tick(halves: Halves) -> None:
+    parent = halves.parent
+    halves.child.cycle()
+    parent.poll()
+    parent.poll(wait=0.001)                # nothing comes: one wait, in vain
+    assert parent.late_missed == 1
+    for _ in range(3):
+        parent.poll(wait=5.0)              # no more waiting until a reading comes
+    assert parent.late_missed == 1
+    halves.child.cycle()
+    parent.poll(wait=5.0)
+    halves.child.cycle()
+    parent.poll(wait=5.0)
+    assert parent.late_missed == 1 and len(halves.readings) == 3
+
+
+def test_the_wait_ends_a_share_of_the_period_past_the_tick_deadline() -> None:
+    from servoflow.daemon.loop.leaders import LATE_WAIT_MAX, LeaderInput
+
+    now = [100.0001]
+    waits: list[float] = []
+    worker = SimpleNamespace(poll=waits.append)
+    leaders = LeaderInput.__new__(LeaderInput)
+    leaders._processes = (worker, worker)
+    leaders._waits = (True, False)                  # the second bus reads slower than the loop
+    leaders.late_wait = LATE_WAIT_MAX
+    leaders.clock = lambda: now[0]
+    leaders.poll_errors = 0
+    leaders.poll(100.0)
+    assert waits == [pytest.approx(LATE_WAIT_MAX - 0.0001), 0.0]
+    now[0] = 100.001                                # the tick itself woke later than that
+    leaders.poll(100.0)
+    leaders.poll()                                  # no deadline given: no waiting
+    assert waits[2:] == [0.0, 0.0, 0.0, 0.0]

@@ -49,6 +49,13 @@ log = logging.getLogger(__name__)
 
 # Sync reads timed at start to learn how fast the wire lets a leader bus be read.
 RATE_PROBES = 5
+# How long past its deadline a tick waits for the reading a worker process timed for it
+# (a share of the period, at most LATE_WAIT_MAX): a read that ends that little late costs
+# its lateness instead of the period until the next tick. On the 2-core bench host half of
+# the reads that missed their tick at 500 Hz did so by under 0.4 ms (bench/README.md,
+# "Leader-arm teleoperation"); the wait delays that tick's goals by as much, so it is short.
+LATE_WAIT_SHARE = 0.25
+LATE_WAIT_MAX = 0.0005
 
 
 def map_angle(angle: float, span: tuple[float, float] | None, lo: float, hi: float) -> float:
@@ -101,6 +108,8 @@ class LeaderInput:
         for lb in self.buses:
             self.driven[lb.joints] = True
         self._processes: tuple[LeaderProcessWorker, ...] = ()   # the workers polled each tick
+        self._waits: tuple[bool, ...] = ()        # per worker process: its bus reads at the loop rate
+        self.late_wait = min(LATE_WAIT_SHARE * period, LATE_WAIT_MAX)
         self.poll_errors = 0
         self._lo = np.array([j.min for j in config.joints])
         self._hi = np.array([j.max for j in config.joints])
@@ -168,6 +177,7 @@ class LeaderInput:
         when one does not come up."""
         priority = worker_priority(setup.clock)
         launched: list[LeaderProcessWorker] = []
+        waits: list[bool] = []
         for lb in self.buses:
             if not setup.takes_process(lb.name):
                 continue
@@ -179,12 +189,15 @@ class LeaderInput:
             lb.worker = worker
             worker.launch()
             launched.append(worker)
+            # a bus read slower than the loop has no reading timed for every tick to wait for
+            waits.append(lb.rate_hz >= self.config.daemon.rate_hz)
         for worker in launched:
             try:
                 worker.wait_ready()
             except BaseException as exc:
                 raise StartupError(f"leader bus {worker.name!r}: worker process: {exc}") from exc
         self._processes = tuple(launched)
+        self._waits = tuple(waits)
 
     def start(self, buses: Mapping[str, Any], *, threaded: bool, deadline: Callable[[], float] | None,
               schedule: tuple[float, float] | None = None, realtime_priority: int | None = None) -> None:
@@ -206,12 +219,15 @@ class LeaderInput:
             if threaded:
                 worker.start()
 
-    def poll(self) -> None:
+    def poll(self, deadline: float = math.nan) -> None:
         """The readings the leader worker processes sent since the last tick, into the inbox
-        (the loop thread, at the start of a tick, before it takes targets)."""
-        for worker in self._processes:
+        (the loop thread, at the start of the tick for ``deadline``, before it takes
+        targets); a reading timed for this tick and not yet come is waited for until
+        :attr:`late_wait` past the deadline (none when ``deadline`` is NaN)."""
+        for worker, waits in zip(self._processes, self._waits):
+            wait = min(deadline + self.late_wait - self.clock(), self.late_wait) if waits else 0.0
             try:
-                worker.poll()
+                worker.poll(wait if wait > 0.0 else 0.0)
             except Exception:   # a reading that breaks the mapping must not stop the robot's loop
                 self.poll_errors += 1
                 if self.poll_errors <= 10:
@@ -306,6 +322,8 @@ class LeaderInput:
                 "read_hz": round(w.rate, 1), "read_ms": w.read_time.summary().as_dict(1e3),
                 "writes": 0,
             })
+            if isinstance(w, LeaderProcessWorker):
+                out[-1].update(late_taken=w.late_taken, late_missed=w.late_missed)
         return out
 
 

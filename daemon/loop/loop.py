@@ -398,7 +398,7 @@ class ControlLoop:
         if self.leaders:
             # leader readings from worker processes (or, unthreaded, read now) enter the
             # inbox before this tick takes its targets
-            self.leaders.poll()
+            self.leaders.poll(sched.deadline)
             if not self.threaded:
                 self.leaders.service()
         self.limits.close_in(T, self.target)

@@ -18,7 +18,10 @@ CLOCK_MONOTONIC, which both processes share). Two socketpairs:
   (the positions that answered, the read's time and duration, counters, port up, read rate).
   The *loop thread* drains them at the start of each tick, before it takes targets, with
   non-blocking ``recv`` calls (:meth:`LeaderProcessWorker.poll`): each reading goes through
-  ``on_read`` into the inbox in the tick it arrived, and no daemon thread wakes for it;
+  ``on_read`` into the inbox in the tick it arrived, and no daemon thread wakes for it.
+  When the reading timed for a tick has not come yet, the tick may wait a little for it
+  (``wait``; see :mod:`..loop.leaders` for how long): a read that ends a fraction of a
+  millisecond late then costs that fraction, not the whole period until the next tick;
 * control, both ways (pickled tuples, rare): daemon -> child the schedule and stop; child ->
   daemon ready or failed at start and the last error when it changes. A thread of the
   daemon waits on it, blocked in ``recv`` nearly always; it is also what sees the child end.
@@ -106,6 +109,9 @@ class LeaderProcessWorker(ChildHandle):
         self.up = True
         self.rate = 0.0
         self.reports = 0
+        self.late_taken = 0              # ticks that waited for their reading and got it
+        self.late_missed = 0             # ticks that waited for it in vain
+        self._expecting = False          # the last tick had a reading: this one should too
         # None: the worker starts a fork server of its own and ends it with itself
         self.forkserver = forkserver
         self._own_server = forkserver is None
@@ -158,26 +164,46 @@ class LeaderProcessWorker(ChildHandle):
         self._close_own_server()
 
     # -- what the child reports ----------------------------------------------------------
-    def poll(self) -> None:
+    def poll(self, wait: float = 0.0) -> None:
         """Every report queued since the last call, in order, each reading handed to
-        ``on_read`` (the loop thread, at the start of a tick)."""
+        ``on_read`` (the loop thread, at the start of a tick). When none has come and the
+        previous call had one, wait up to ``wait`` seconds for it: after a call that waited
+        in vain there is no more waiting until a reading comes (a child that stopped
+        reading, a port gone), so a silent bus costs the loop one wait, not one a tick."""
+        got = self._drain()
+        if not got and wait > 0.0 and self._expecting and self._reports is not None:
+            try:
+                ready, _, _ = select.select((self._reports,), (), (), wait)
+            except (InterruptedError, OSError, ValueError):
+                ready = []
+            got = bool(ready) and self._drain()
+            if got:
+                self.late_taken += 1
+            else:
+                self.late_missed += 1
+        self._expecting = got
+
+    def _drain(self) -> bool:
+        """Take the queued reports; whether there was one."""
         sock = self._reports
         if sock is None:
-            return
+            return False
         rec = self._report
+        got = False
         while True:
             try:
                 size = sock.recv_into(rec.raw)
             except (BlockingIOError, InterruptedError):
-                return
+                return got
             except OSError:
                 size = 0
             if size == 0:        # the child's end closed: nothing more will come
                 self._reports = None
                 with contextlib.suppress(OSError):
                     sock.close()
-                return
+                return got
             self._take(rec)
+            got = True
 
     def _take(self, rec: LeaderReport) -> None:
         self.reports += 1
