@@ -285,25 +285,36 @@ def test_the_leader_bus_is_only_ever_read_and_torqued_off(pair: Pair) -> None:
     assert all(s.registers["torque_enable"] == 0 for s in hand.servos)
 
 
-def test_a_killed_leader_worker_process_is_reported_its_joints_go_stale_and_the_follower_holds(
-        pair: Pair) -> None:
+def test_a_killed_leader_worker_process_is_reported_held_and_replaced_without_a_jump(pair: Pair) -> None:
     worker = pair.daemon.loop.leaders.buses[0].worker if pair.daemon.loop is not None else None
     if not isinstance(worker, LeaderProcessWorker):
         pytest.skip("a leader bus read by a thread of the daemon")
     pair.move_leader("elbow", 20.0)
     pair.wait_goal("elbow", 20.0)
     assert worker.pid is not None
+    reads = worker.counters.reads
     os.kill(worker.pid, signal.SIGKILL)
     t0 = time.monotonic()
-    wait_for(lambda: not pair.leader_status("elbow")["online"], 5.0, lambda: "leader still online")
+    wait_for(lambda: not pair.leader_status("elbow")["online"] or worker.restarts > 0, 5.0,
+             lambda: "leader still online")
+    if worker.restarts == 0:           # (a slow host may see the new one first)
+        hand = next(b for b in pair.status()["buses"] if b["name"] == "hand")
+        assert not hand["up"] and "worker process ended" in hand["last_error"]
+    pair.move_leader("elbow", -20.0)                      # moved while nobody reads it
+    servo = pair.leader_servo("elbow")
+    torque = servo.model.registers["torque_enable"].address
+    with pair.hand.lock:
+        servo.host_write(torque, bytes([1]))              # whatever killed it reset the servo
+    wait_for(lambda: worker.restarts == 1, 10.0, lambda: "no new worker process")
+    # until the new child read, the follower held where it was
+    assert all(abs(g - 20.0) <= 0.5 for t, g in pair.goals_written("elbow", since=t0) if t < worker.restarted_at)
+    wait_for(lambda: servo.registers["torque_enable"] == 0, 5.0, lambda: "no torque off from the new worker")
+    pair.move_leader("elbow", -20.0)
+    pair.wait_goal("elbow", -20.0)
+    assert_no_jump(pair.goals_written("elbow", since=t0))      # 40 deg away: no jump
     hand = next(b for b in pair.status()["buses"] if b["name"] == "hand")
-    assert not hand["up"] and "worker process ended" in hand["last_error"]
-    assert not worker.alive
-    pair.move_leader("elbow", -20.0)                      # nobody reads it any more
-    time.sleep(STALE * 2)
-    assert pair.goal("elbow") == pytest.approx(20.0, abs=0.5)    # held
-    assert pair.state("elbow")["leader"] is None
-    assert all(abs(g - 20.0) <= 0.5 for _t, g in pair.goals_written("elbow", since=t0))
+    assert hand["up"] and hand["restarts"] == 1 and hand["reads"] > reads     # counts carried over
+    assert worker.alive
 
 
 def test_a_stopped_leader_worker_process_ends_and_releases_its_port(tmp_path: Path) -> None:

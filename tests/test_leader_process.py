@@ -216,3 +216,20 @@ def test_the_wait_ends_a_share_of_the_period_past_the_tick_deadline() -> None:
     leaders.poll(100.0)
     leaders.poll()                                  # no deadline given: no waiting
     assert waits[2:] == [0.0, 0.0, 0.0, 0.0]
+
+
+def test_a_child_that_ended_is_replaced_unless_the_worker_stops_first() -> None:
+    import threading
+
+    worker = LeaderProcessWorker("hand", BusSpec("feetech-sts", "/dev/null", 1000000), (1, 2),
+                                 period=0.004, on_read=lambda pos, at: None)
+    worker._ended(True, -9)                # before the schedule: nothing to restart into
+    assert not worker.up and "exit code -9" in worker.counters.last_error
+    assert not [t for t in threading.enumerate() if t.name.endswith("-restart")]
+    worker._schedule = (0.0, 0.004)
+    worker._ended(True, -9)
+    restarter = next(t for t in threading.enumerate() if t.name == "servoflow-leader-hand-restart")
+    worker.stop()                          # within the restart delay
+    restarter.join(5.0)
+    assert not restarter.is_alive()
+    assert worker.forkserver is None and worker.restarts == 0     # no child was forked

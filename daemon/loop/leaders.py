@@ -323,7 +323,7 @@ class LeaderInput:
                 "writes": 0,
             })
             if isinstance(w, LeaderProcessWorker):
-                out[-1].update(late_taken=w.late_taken, late_missed=w.late_missed)
+                out[-1].update(late_taken=w.late_taken, late_missed=w.late_missed, restarts=w.restarts)
         return out
 
 

@@ -150,6 +150,11 @@ class LeaderWorker:
         self._rlog = RateLimitedLog(log, clock, interval=5.0)
 
     # -- lifecycle ------------------------------------------------------------------------
+    def assume_away(self) -> None:
+        """Take every servo as back from an absence: the first read that reaches each is
+        followed by torque off (a worker that starts in place of one that died)."""
+        self._absent = set(self.ids)
+
     def start(self) -> None:
         self._runner.start()
 

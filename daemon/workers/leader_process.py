@@ -28,6 +28,11 @@ CLOCK_MONOTONIC, which both processes share). Two socketpairs:
 
 A child that ends unasked is logged and shown (the bus down, its exit code as the last
 error); it sends no more readings, so its joints go stale and hold like any silent input.
+A thread of the daemon then forks a new one after RESTART_FIRST seconds (doubling up to
+RESTART_MAX while the new ones fail to start), given the same schedule; its first read of
+each servo is followed by torque off, as for a servo back from an absence, since whatever
+killed the child may have reset the servos too. Its joints then move from where they held,
+along their dynamics, as when an unplugged leader comes back.
 Like the follower's worker processes, the child ignores the stop signals sent to the whole
 service and ends when told or when the daemon's end of the control channel closes.
 """
@@ -52,7 +57,7 @@ from ..base.clock import set_thread_timer_slack
 from ..base.latency import LatencyStats
 from .forkserver import ForkServer, WorkerProcess
 from .leader import LeaderCounters, LeaderWorker, OnRead, ReadOnlyBus
-from .process import BusSpec, ChildHandle, Record, _pack_error, settle_child, unpack_error
+from .process import READY_TIMEOUT, BusSpec, ChildHandle, Record, _pack_error, settle_child, unpack_error
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +67,8 @@ TIMER_SLACK_NS = 1000      # the child's, as the loop thread's (RealClock)
 # lock it then shared with the tick and the goal write; here only the CPU is shared, and
 # fewer readings miss their tick (bench/README.md, "Leader-arm teleoperation").
 PROCESS_READ_QUANTILE = 90.0
+RESTART_FIRST = 1.0        # s from a child's unasked end to the first new one
+RESTART_MAX = 30.0         # s between attempts at most, while new children fail to start
 #: LeaderCounters fields a report carries (last_error travels as text on the control channel).
 COUNTERS = ("reads", "read_errors", "missing_replies", "torque_offs", "port_gone")
 
@@ -124,25 +131,43 @@ class LeaderProcessWorker(ChildHandle):
         self._receiver: threading.Thread | None = None
         self._stopped = False
         self._gone = False               # the child ended unasked
+        self.restarts = 0                # new children that came up after one ended unasked
+        self.restarted_at = math.nan     # when the newest of them was told to read (monotonic)
+        self._schedule: tuple[float, float] | None = None
+        self._carried = [0] * len(COUNTERS)    # the counts of the children before this one
+        self._life = threading.Lock()          # a restart and a stop, one at a time
+        self._stopping = threading.Event()
 
     # -- lifecycle --------------------------------------------------------------------
-    def launch(self) -> None:
-        """Have the fork server fork the child (returns once it exists; :meth:`wait_ready`)."""
+    def launch(self, *, torque_off_first: bool = False) -> None:
+        """Have the fork server fork the child (returns once it exists; :meth:`wait_ready`).
+        ``torque_off_first``: the child switches each servo's torque off after its first
+        read of it (a restart)."""
         setup = {
             "name": self.name, "protocol": self.spec.protocol, "port": self.spec.port,
             "baudrate": self.spec.baudrate, "models": dict(self.spec.models),
             "options": dict(self.spec.options), "ids": self.ids, "period": self.period,
             "realtime_priority": self.realtime_priority, "log_level": self.log_level,
+            "torque_off_first": torque_off_first,
             "entry": f"{__name__}:child_main", "prepare": "servoflow.daemon.workers.process:import_driver",
         }
         (self._reports,) = self._fork(setup, 1, self.log_level, f"servoflow-leader-{self.name}-rx")
 
     def begin(self, start: float, period: float) -> None:
         """Start reading, each read timed to end before a deadline ``start + k * period``."""
+        self._schedule = (float(start), float(period))
         self._send(("schedule", float(start), float(period)))
 
     def stop(self, timeout: float = 1.0) -> None:
-        """Stop the child (it closes its port) and wait for it; killed when it does not end."""
+        """Stop the child (it closes its port) and wait for it; killed when it does not end.
+        No new child is started after this."""
+        self._stopping.set()
+        with self._life:
+            self._end_child(timeout)
+        self._close_own_server()
+
+    def _end_child(self, timeout: float) -> None:
+        """Stop this child (when it still runs) and close what joins us to it."""
         if self._stopped:
             return
         self._stopped = True
@@ -161,7 +186,6 @@ class LeaderProcessWorker(ChildHandle):
             with contextlib.suppress(OSError):
                 self._reports.close()
             self._reports = None
-        self._close_own_server()
 
     # -- what the child reports ----------------------------------------------------------
     def poll(self, wait: float = 0.0) -> None:
@@ -197,8 +221,9 @@ class LeaderProcessWorker(ChildHandle):
                 return got
             except OSError:
                 size = 0
-            if size == 0:        # the child's end closed: nothing more will come
-                self._reports = None
+            if size == 0:        # the child's end closed: nothing more will come from it
+                if self._reports is sock:      # (a restart may have put a new one in)
+                    self._reports = None
                 with contextlib.suppress(OSError):
                     sock.close()
                 return got
@@ -209,7 +234,7 @@ class LeaderProcessWorker(ChildHandle):
         self.reports += 1
         c = self.counters
         for i, name in enumerate(COUNTERS):
-            setattr(c, name, int(rec.counters[i]))
+            setattr(c, name, self._carried[i] + int(rec.counters[i]))
         at, duration, up, rate = (float(v) for v in rec.scalars)
         # a report still queued when the child died must not show its bus up again
         self.up = up > 0.0 and not self._gone
@@ -225,10 +250,57 @@ class LeaderProcessWorker(ChildHandle):
         self.on_read(positions, at)
 
     def _ended(self, unasked: bool, code: int | None) -> None:
-        if unasked:      # no more readings: the joints go stale and hold
-            self._gone = True
-            self.up = False
-            self.counters.last_error = f"worker process ended (exit code {'?' if code is None else code})"
+        if not unasked:
+            return
+        # no more readings: the joints go stale and hold until a new child reads
+        self._gone = True
+        self.up = False
+        self.counters.last_error = f"worker process ended (exit code {'?' if code is None else code})"
+        if self._schedule is not None and not self._stopping.is_set():
+            threading.Thread(target=self._restart, name=f"servoflow-leader-{self.name}-restart",
+                             daemon=True).start()
+
+    def _restart(self) -> None:
+        """A new child in place of the one that ended, until one comes up or a stop."""
+        delay = RESTART_FIRST
+        while not self._stopping.wait(delay):
+            with self._life:
+                if self._stopping.is_set():
+                    return
+                try:
+                    self._relaunch()
+                except Exception as exc:
+                    log.error("leader bus %s: new worker process failed: %s; next try in %.0f s",
+                              self.name, exc, min(delay * 2.0, RESTART_MAX))
+                    self.counters.last_error = f"worker process restart: {exc}"
+                else:
+                    log.info("leader bus %s: new worker process reading", self.name)
+                    return
+            delay = min(delay * 2.0, RESTART_MAX)
+
+    def _relaunch(self) -> None:
+        assert self._schedule is not None
+        self._end_child(0.0)               # reap the one that ended, close its channels
+        self._carried = [getattr(self.counters, name) for name in COUNTERS]
+        self._ready = concurrent.futures.Future()
+        self._stopped = False
+        self.launch(torque_off_first=True)
+        given_up = time.monotonic() + READY_TIMEOUT
+        while True:
+            try:
+                self._ready.result(0.1)
+                break
+            except concurrent.futures.TimeoutError:
+                if self._stopping.is_set() or time.monotonic() > given_up:
+                    self._end_child(1.0)
+                    raise RuntimeError(f"did not start within {READY_TIMEOUT:g} s") from None
+            except BaseException:
+                self._end_child(1.0)
+                raise
+        self.restarted_at = time.monotonic()
+        self.begin(*self._schedule)
+        self._gone = False
+        self.restarts += 1
 
     def _apply(self, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
@@ -338,6 +410,8 @@ def child_main(keep: Sequence[int], cfg: Mapping[str, Any]) -> int:
         worker = _ChildLeaderWorker(ctl, reports, cfg["name"], ReadOnlyBus(bus), cfg["ids"],
                                     period=cfg["period"], clock=time.monotonic,
                                     realtime_priority=cfg["realtime_priority"])
+        if cfg["torque_off_first"]:
+            worker.assume_away()
     except Exception as exc:
         with contextlib.suppress(OSError, ValueError):
             ctl.send(("failed", _pack_error(exc)))
