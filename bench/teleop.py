@@ -59,6 +59,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -323,17 +324,21 @@ def latencies(steps: list[tuple[float, int, float]], reads: list[tuple[float, di
     return np.array(out).reshape(-1, 2)
 
 
-def late_share(reads: list[tuple[float, dict[int, int]]], ticks: np.ndarray, period: float) -> float:
-    """The share of readings whose first tick after them came more than half a period later:
-    they were read too late for the tick they were timed for."""
+def late_share(reads: list[tuple[float, float, bool]], ticks: np.ndarray, period: float) -> float:
+    """The share of readings the loop took more than half a period after they were read:
+    they missed the tick they were timed for. Per reading: its read time, when it was handed
+    on, and whether that was by the loop thread (a worker process's reading, taken in the
+    tick) or by a worker thread (into the inbox: the next tick takes it)."""
     at = np.array([r[0] for r in reads])
-    i = np.searchsorted(ticks, at)
+    handed = np.array([r[1] for r in reads])
+    by_thread = np.array([not r[2] for r in reads], dtype=bool)
+    i = np.searchsorted(ticks, handed[by_thread])
     ok = i < len(ticks)
-    waits = ticks[i[ok]] - at[ok]
-    missed = period - waits[waits > period / 2]
-    if missed.size:
-        print(f"    missed their tick by (ms): p50 {np.percentile(missed, 50) * 1e3:.3f}, "
-              f"p90 {np.percentile(missed, 90) * 1e3:.3f}, max {missed.max() * 1e3:.3f}", flush=True)
+    took = handed.copy()
+    took[np.flatnonzero(by_thread)[ok]] = ticks[i[ok]]
+    keep = ~by_thread
+    keep[np.flatnonzero(by_thread)[ok]] = True
+    waits = took[keep] - at[keep]
     return float(np.mean(waits > period / 2)) if len(waits) else math.nan
 
 
@@ -392,6 +397,7 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
             daemon = Daemon(config, bus_options={"margin_s": 0.05})
             ticks: list[tuple[float, np.ndarray]] = []
             reads: list[tuple[float, dict[int, int]]] = []
+            handed: list[tuple[float, float, bool]] = []  # (read time, handed on, by the loop thread)
             daemon.start()
             try:
                 loop = daemon.loop
@@ -401,6 +407,7 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
 
                 def on_read(lb: Any, positions: Any, at: float) -> None:
                     reads.append((at, dict(positions)))
+                    handed.append((at, time.monotonic(), threading.current_thread() is threading.main_thread()))
                     original(lb, positions, at)
 
                 leaders.on_read = on_read  # type: ignore[method-assign]
@@ -429,7 +436,7 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
     lat = latencies(h.steps, reads, writes, write_wire_s())
     return Result(f"servoflow {rate:g} Hz (leader {kind})", 1.0 / rate, lat, peak_jerk(t[keep], y[keep]),
                   tracking(t[keep], y[keep], h.t0), designed_lag(rate, seconds, smoothing),
-                  late_share([r for r in reads if r[0] > h.t0 + WARMUP_S], t, 1.0 / rate), read_stats)
+                  late_share([r for r in handed if r[0] > h.t0 + WARMUP_S], t, 1.0 / rate), read_stats)
 
 
 def run_plain(seconds: float, return_delay_us: int) -> Result:
