@@ -347,3 +347,43 @@ def test_a_stopped_leader_worker_process_ends_and_releases_its_port(tmp_path: Pa
         bus.close()
     finally:
         emulator.stop()
+
+
+def test_a_new_leader_worker_process_that_cannot_start_is_tried_again_later(tmp_path: Path) -> None:
+    import threading
+
+    path = tmp_path / "pair.toml"
+    path.write_text(ROBOT.format(rate=RATE, stale=STALE, tmp=tmp_path, cap=CAP, leader_worker="process"))
+    config = load_config(path)
+    emulator = EmulatedRobot(config).start()
+    hand = config.bus("hand")
+    ids = tuple(e.id for e in config.leaders_on("hand"))
+    reads: list[float] = []
+    worker = LeaderProcessWorker("hand", BusSpec(hand.protocol, hand.port, hand.baudrate,
+                                                 models={i: "STS3215" for i in ids}),
+                                 ids, period=1.0 / RATE, on_read=lambda pos, at: reads.append(at))
+    try:
+        worker.launch()
+        worker.wait_ready()
+        worker.begin(time.monotonic(), 1.0 / RATE)
+        wait_for(lambda: worker.poll() or len(reads) > 5, 5.0, lambda: f"{len(reads)} readings")
+        first = worker.proc
+        assert first is not None
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait(5.0)
+        squatter = open_bus(hand.protocol, hand.port, hand.baudrate)    # the port taken meanwhile
+        try:
+            wait_for(lambda: "restart" in worker.counters.last_error, 8.0,
+                     lambda: f"no failed restart: {worker.counters.last_error!r}")
+            restarters = [t for t in threading.enumerate() if t.name.endswith("-restart")]
+            assert len(restarters) == 1 and worker.restarts == 0
+        finally:
+            squatter.close()
+        n = len(reads)
+        wait_for(lambda: worker.poll() or (worker.restarts == 1 and len(reads) > n + 5), 10.0,
+                 lambda: f"restarts {worker.restarts}, last error {worker.counters.last_error!r}")
+        assert worker.up and worker.proc is not first
+    finally:
+        worker.stop()
+        emulator.stop()
+    assert not [t for t in threading.enumerate() if t.name.endswith("-restart")]

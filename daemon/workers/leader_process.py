@@ -137,6 +137,7 @@ class LeaderProcessWorker(ChildHandle):
         self._carried = [0] * len(COUNTERS)    # the counts of the children before this one
         self._life = threading.Lock()          # a restart and a stop, one at a time
         self._stopping = threading.Event()
+        self._restarter: threading.Thread | None = None
 
     # -- lifecycle --------------------------------------------------------------------
     def launch(self, *, torque_off_first: bool = False) -> None:
@@ -256,9 +257,12 @@ class LeaderProcessWorker(ChildHandle):
         self._gone = True
         self.up = False
         self.counters.last_error = f"worker process ended (exit code {'?' if code is None else code})"
-        if self._schedule is not None and not self._stopping.is_set():
-            threading.Thread(target=self._restart, name=f"servoflow-leader-{self.name}-restart",
-                             daemon=True).start()
+        restarting = self._restarter is not None and self._restarter.is_alive()
+        if self._schedule is not None and not self._stopping.is_set() and not restarting:
+            # (a new child that fails to start ends here too: the restarter tries again)
+            self._restarter = threading.Thread(target=self._restart, daemon=True,
+                                               name=f"servoflow-leader-{self.name}-restart")
+            self._restarter.start()
 
     def _restart(self) -> None:
         """A new child in place of the one that ended, until one comes up or a stop."""
