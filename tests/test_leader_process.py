@@ -125,9 +125,7 @@ def test_a_servo_back_gets_torque_off_and_nothing_else_is_written(halves: Halves
     child.cycle()
     halves.bus.positions[2] = 1500
     child.cycle()
-    # the reading leaves before the torque off it prompts; the next report counts it
-    child.cycle()
-    halves.parent.poll()
+    halves.parent.poll()                   # the report of that read counts its torque off
     writes = [c for c in halves.bus.calls if c[0] != "read"]
     assert writes == [("torque", ((2,), False))]
     assert halves.parent.counters.torque_offs == 1

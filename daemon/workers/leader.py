@@ -232,9 +232,11 @@ class LeaderWorker:
             self._rlog.log(logging.WARNING, "missing", "leader bus %s: no position from servo(s) %s",
                            self.name, ", ".join(map(str, sorted(missing))))
         self._absent = missing
-        self.on_read(positions, now)
+        # before the reading goes on: the follower takes it up once the leader is free to
+        # move by hand again, and the worker process's report already counts the torque off
         if self._torque_due:
             self._torque_off()
+        self.on_read(positions, now)
 
     def _torque_off(self) -> None:
         ids = sorted(self._torque_due)
