@@ -97,6 +97,10 @@ ADDR_GOAL, ADDR_PRESENT, ADDR_TORQUE = 42, 56, 40
 # (9): servos answer from their own CPU and are never preempted by the host.
 EMULATOR_PRIORITY = 20
 WARMUP_S = 1.0             # dropped from jerk and tracking: the follower catching up from rest
+# The daemon's loop ticks this long before the hand starts to move, as a person picks the
+# leader up once the daemon runs: the loop's first ticks after its start (which, driven
+# by this script, begin late on the schedule the start set) are not teleoperation.
+SETTLE_S = 0.5
 
 
 def hand(t: float, k: int) -> float:
@@ -414,6 +418,9 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
                 worker = loop.workers["arm"]
                 worker.enable_trace(200_000)
                 loop.tick_observers.append(lambda now: ticks.append((now, loop.commanded.copy())))
+                settled = time.monotonic() + SETTLE_S
+                while time.monotonic() < settled:
+                    loop.tick()
                 h.start()
                 end = time.monotonic() + seconds
                 while time.monotonic() < end:
