@@ -59,6 +59,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -96,6 +97,10 @@ ADDR_GOAL, ADDR_PRESENT, ADDR_TORQUE = 42, 56, 40
 # (9): servos answer from their own CPU and are never preempted by the host.
 EMULATOR_PRIORITY = 20
 WARMUP_S = 1.0             # dropped from jerk and tracking: the follower catching up from rest
+# The daemon's loop ticks this long before the hand starts to move, as a person picks the
+# leader up once the daemon runs: the loop's first ticks after its start (which, driven
+# by this script, begin late on the schedule the start set) are not teleoperation.
+SETTLE_S = 0.5
 
 
 def hand(t: float, k: int) -> float:
@@ -260,6 +265,7 @@ class Result:
     rms: float
     lag_rms: float
     late: float = math.nan      # share of leader readings that waited over half a period for a tick
+    reads: str = ""             # the leader worker's reads: per second, duration p50/p99/max
 
 
 def pooled(runs: list[Result]) -> Result:
@@ -269,7 +275,7 @@ def pooled(runs: list[Result]) -> Result:
     first = runs[0]
     return Result(first.label, first.period, np.concatenate([r.latencies for r in runs]),
                   float(np.median([r.jerk for r in runs])), float(np.median([r.rms for r in runs])),
-                  first.lag_rms, float(np.mean([r.late for r in runs])))
+                  first.lag_rms, float(np.mean([r.late for r in runs])), "; ".join(r.reads for r in runs))
 
 
 def tracking(t: np.ndarray, commanded: np.ndarray, t0: float) -> float:
@@ -322,13 +328,21 @@ def latencies(steps: list[tuple[float, int, float]], reads: list[tuple[float, di
     return np.array(out).reshape(-1, 2)
 
 
-def late_share(reads: list[tuple[float, dict[int, int]]], ticks: np.ndarray, period: float) -> float:
-    """The share of readings whose first tick after them came more than half a period later:
-    they were read too late for the tick they were timed for."""
+def late_share(reads: list[tuple[float, float, bool]], ticks: np.ndarray, period: float) -> float:
+    """The share of readings the loop took more than half a period after they were read:
+    they missed the tick they were timed for. Per reading: its read time, when it was handed
+    on, and whether that was by the loop thread (a worker process's reading, taken in the
+    tick) or by a worker thread (into the inbox: the next tick takes it)."""
     at = np.array([r[0] for r in reads])
-    i = np.searchsorted(ticks, at)
+    handed = np.array([r[1] for r in reads])
+    by_thread = np.array([not r[2] for r in reads], dtype=bool)
+    i = np.searchsorted(ticks, handed[by_thread])
     ok = i < len(ticks)
-    waits = ticks[i[ok]] - at[ok]
+    took = handed.copy()
+    took[np.flatnonzero(by_thread)[ok]] = ticks[i[ok]]
+    keep = ~by_thread
+    keep[np.flatnonzero(by_thread)[ok]] = True
+    waits = took[keep] - at[keep]
     return float(np.mean(waits > period / 2)) if len(waits) else math.nan
 
 
@@ -387,6 +401,7 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
             daemon = Daemon(config, bus_options={"margin_s": 0.05})
             ticks: list[tuple[float, np.ndarray]] = []
             reads: list[tuple[float, dict[int, int]]] = []
+            handed: list[tuple[float, float, bool]] = []  # (read time, handed on, by the loop thread)
             daemon.start()
             try:
                 loop = daemon.loop
@@ -396,19 +411,30 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
 
                 def on_read(lb: Any, positions: Any, at: float) -> None:
                     reads.append((at, dict(positions)))
+                    handed.append((at, time.monotonic(), threading.current_thread() is threading.main_thread()))
                     original(lb, positions, at)
 
                 leaders.on_read = on_read  # type: ignore[method-assign]
                 worker = loop.workers["arm"]
                 worker.enable_trace(200_000)
                 loop.tick_observers.append(lambda now: ticks.append((now, loop.commanded.copy())))
+                settled = time.monotonic() + SETTLE_S
+                while time.monotonic() < settled:
+                    loop.tick()
                 h.start()
                 end = time.monotonic() + seconds
                 while time.monotonic() < end:
                     loop.tick()
                 h.stop()
                 writes = worker.take_trace()
-                kind = "process" if isinstance(leaders.buses[0].worker, LeaderProcessWorker) else "thread"
+                reader = leaders.buses[0].worker
+                kind = "process" if isinstance(reader, LeaderProcessWorker) else "thread"
+                took = reader.read_time.summary()
+                read_stats = (f"{reader.rate:.0f}/s, {took.p50 * 1e3:.2f}/{took.p99 * 1e3:.2f}/"
+                              f"{took.max * 1e3:.2f} ms")
+                if kind == "process":
+                    read_stats += (f", ticks that waited for their reading: got it {reader.late_taken}, "
+                                   f"in vain {reader.late_missed}")
             finally:
                 daemon.shutdown()
     t = np.array([x[0] for x in ticks])
@@ -417,7 +443,7 @@ def run_servoflow(rate: float, seconds: float, smoothing: float, return_delay_us
     lat = latencies(h.steps, reads, writes, write_wire_s())
     return Result(f"servoflow {rate:g} Hz (leader {kind})", 1.0 / rate, lat, peak_jerk(t[keep], y[keep]),
                   tracking(t[keep], y[keep], h.t0), designed_lag(rate, seconds, smoothing),
-                  late_share([r for r in reads if r[0] > h.t0 + WARMUP_S], t, 1.0 / rate))
+                  late_share([r for r in handed if r[0] > h.t0 + WARMUP_S], t, 1.0 / rate), read_stats)
 
 
 def run_plain(seconds: float, return_delay_us: int) -> Result:
@@ -589,7 +615,8 @@ def main(argv: list[str] | None = None) -> int:
         seen, rest = r.latencies[:, 1], r.latencies[:, 0] - r.latencies[:, 1]
         print(f"  {r.label}: {np.percentile(seen, 50) * 1e3:.2f} / {np.percentile(seen, 99) * 1e3:.2f}; "
               f"{np.percentile(rest, 50) * 1e3:.2f} / {np.percentile(rest, 99) * 1e3:.2f}"
-              + (f"; readings that waited over half a period for their tick: {r.late * 100:.1f} %"
+              + (f"; readings that waited over half a period for their tick: {r.late * 100:.1f} %; "
+                 f"leader reads (per second, duration p50/p99/max) {r.reads}"
                  if r is not plain else ""))
     smoothing = (f"leader smoothing {args.smoothing:g} s (critically damped prefilter)" if args.smoothing > 0
                  else "no leader smoothing")
