@@ -31,7 +31,7 @@ Measured per run:
   tick that took them: reads timed for a tick that ended too late for it.
 
 The leader bus's worker is a thread of the daemon or a process of its own as its ``worker``
-setting says (``--leader-worker``; ``auto``, the default: a process from 400 Hz).
+setting says (``--leader-worker``; ``auto``, the default: a process, as the config's).
 
 Goals: latency p99 <= 2 loop periods + the leader read's wire time; peak jerk at least 10x
 lower than the plain loop's; tracking RMS <= the plain loop's + the designed lag.
@@ -72,7 +72,7 @@ without_blas_threads()
 import numpy as np  # noqa: E402
 
 from servoflow.config.loader import parse_config  # noqa: E402
-from servoflow.config.settings import LEADER_SMOOTHING_S, PROCESS_WORKER_HZ  # noqa: E402
+from servoflow.config.settings import LEADER_SMOOTHING_S  # noqa: E402
 from servoflow.daemon.base.clock import set_thread_realtime  # noqa: E402
 from servoflow.daemon.loop.leader_filter import LeaderFilter  # noqa: E402
 from servoflow.daemon.motion.follower import SecondOrderFollower  # noqa: E402
@@ -572,8 +572,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="every servo's Return Delay Time (us; default 0, as `servoflow setup "
                    "--return-delay 0` leaves a bus; the STS3215's factory value is 500)")
     p.add_argument("--leader-worker", choices=("auto", "thread", "process"), default="auto",
-                   help="the leader bus's `worker` setting (default auto: a process from "
-                   f"{PROCESS_WORKER_HZ:g} Hz, as the config's)")
+                   help="the leader bus's `worker` setting (default auto: a process, as the config's)")
     p.add_argument("--repeat", type=int, default=1,
                    help="runs of each loop, in turn; the latency percentiles pool every run's steps")
     p.add_argument("--realtime", action="store_true",

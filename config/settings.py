@@ -269,7 +269,8 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bus", "worker", "choice",
             "where this bus's transactions (a leader bus's reads) run: a thread of the daemon, or a forked process of "
             "its own (no interpreter lock shared with the control loop, about 12 MB more "
-            f"memory); `auto` takes a process from `rate_hz` {PROCESS_WORKER_HZ:g} up ({_THREADS})",
+            f"memory); `auto` takes a process from `rate_hz` {PROCESS_WORKER_HZ:g} up, and always for a "
+            f"leader bus, whose reads are timed to the loop's deadlines ({_THREADS})",
             "auto", choices=BUS_WORKERS),
     Setting("bus", "allow_remote", "boolean",
             "a `port` URL that reaches another machine (`socket://`, `rfc2217://` to anything "

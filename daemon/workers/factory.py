@@ -35,8 +35,11 @@ class WorkerStartError(StartError, RuntimeError):
 
 
 def uses_process(bus: BusConfig, rate_hz: float) -> bool:
-    """Whether a bus's worker runs in a process of its own (``worker``, "auto": by rate)."""
-    return bus.worker == "process" or (bus.worker == "auto" and rate_hz >= PROCESS_WORKER_HZ)
+    """Whether a bus's worker runs in a process of its own (``worker``; "auto": a leader
+    bus always, any other by rate)."""
+    if bus.worker != "auto":
+        return bus.worker == "process"
+    return bus.is_leader or rate_hz >= PROCESS_WORKER_HZ
 
 
 def _below(priority: int | None) -> int | None:
