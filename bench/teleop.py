@@ -334,15 +334,12 @@ def late_share(reads: list[tuple[float, float, bool]], ticks: np.ndarray, period
     on, and whether that was by the loop thread (a worker process's reading, taken in the
     tick) or by a worker thread (into the inbox: the next tick takes it)."""
     at = np.array([r[0] for r in reads])
-    handed = np.array([r[1] for r in reads])
+    took = np.array([r[1] for r in reads])
     by_thread = np.array([not r[2] for r in reads], dtype=bool)
-    i = np.searchsorted(ticks, handed[by_thread])
-    ok = i < len(ticks)
-    took = handed.copy()
-    took[np.flatnonzero(by_thread)[ok]] = ticks[i[ok]]
-    keep = ~by_thread
-    keep[np.flatnonzero(by_thread)[ok]] = True
-    waits = took[keep] - at[keep]
+    # a worker thread's reading is taken by the first tick after it (none after it: NaN)
+    after = np.append(ticks, math.nan)[np.searchsorted(ticks, took[by_thread])]
+    took[by_thread] = after
+    waits = (took - at)[~np.isnan(took)]
     return float(np.mean(waits > period / 2)) if len(waits) else math.nan
 
 
