@@ -57,7 +57,7 @@ from ..base.clock import set_thread_timer_slack
 from ..base.latency import LatencyStats
 from .forkserver import ForkServer, WorkerProcess
 from .leader import LeaderCounters, LeaderWorker, OnRead, ReadOnlyBus
-from .process import READY_TIMEOUT, BusSpec, ChildHandle, Record, _pack_error, settle_child, unpack_error
+from .process import BusSpec, ChildHandle, Record, _pack_error, settle_child, unpack_error
 
 log = logging.getLogger(__name__)
 
@@ -163,6 +163,9 @@ class LeaderProcessWorker(ChildHandle):
         """Stop the child (it closes its port) and wait for it; killed when it does not end.
         No new child is started after this."""
         self._stopping.set()
+        # a restart waiting for its new child to come up gives up now, not when its wait would run out
+        with contextlib.suppress(concurrent.futures.InvalidStateError):
+            self._ready.set_exception(RuntimeError(f"{self.what}: stopped"))
         with self._life:
             self._end_child(timeout)
         self._close_own_server()
@@ -289,18 +292,7 @@ class LeaderProcessWorker(ChildHandle):
         self._ready = concurrent.futures.Future()
         self._stopped = False
         self.launch(torque_off_first=True)
-        given_up = time.monotonic() + READY_TIMEOUT
-        while True:
-            try:
-                self._ready.result(0.1)
-                break
-            except concurrent.futures.TimeoutError:
-                if self._stopping.is_set() or time.monotonic() > given_up:
-                    self._end_child(1.0)
-                    raise RuntimeError(f"did not start within {READY_TIMEOUT:g} s") from None
-            except BaseException:
-                self._end_child(1.0)
-                raise
+        self.wait_ready(on_fail=lambda: self._end_child(1.0))    # (a stop ends the wait)
         self.restarted_at = time.monotonic()
         self.begin(*self._schedule)
         self._gone = False

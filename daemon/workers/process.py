@@ -287,15 +287,17 @@ class ChildHandle:
             end.setblocking(False)
         return ours[1:]
 
-    def wait_ready(self, timeout: float = READY_TIMEOUT) -> None:
-        """Block until the child has opened its port; raises (and stops it) when it cannot."""
+    def wait_ready(self, timeout: float = READY_TIMEOUT, on_fail: Callable[[], None] | None = None) -> None:
+        """Block until the child has opened its port; raises when it cannot, after
+        ``on_fail`` (default: :meth:`stop`)."""
+        give_up = self.stop if on_fail is None else on_fail
         try:
             self._ready.result(timeout)
         except concurrent.futures.TimeoutError:
-            self.stop()
+            give_up()
             raise RuntimeError(f"{self.what}: worker process did not start within {timeout:g} s") from None
         except BaseException:
-            self.stop()
+            give_up()
             raise
 
     def _close_own_server(self) -> None:
