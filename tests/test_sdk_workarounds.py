@@ -70,8 +70,14 @@ def restore_scs_end() -> Iterator[None]:
 
 
 def test_sts_and_scs_buses_in_one_process(restore_scs_end: None) -> None:
-    with EmulatedBus("feetech-sts", [(1, "STS3215")]) as sts_emu, \
-            EmulatedBus("feetech-scs", [(1, "SCS0009")]) as scs_emu:
+    # A goal write switches an STS servo's torque on and it starts to move: on the real clock
+    # the second round's read found it a few ticks past 2048 whenever more than about 3 ms
+    # passed between the write and the read (a loaded machine). With the motion model's clock
+    # frozen the servos stay where they are, so every read must give exactly the value the
+    # registers hold, in the bus's own byte order.
+    frozen = lambda: 0.0  # noqa: E731
+    with EmulatedBus("feetech-sts", [(1, "STS3215")], clock=frozen) as sts_emu, \
+            EmulatedBus("feetech-scs", [(1, "SCS0009")], clock=frozen) as scs_emu:
         with open_bus("feetech-sts", sts_emu.port) as sts, \
                 open_bus("feetech-scs", scs_emu.port) as scs:
             for end in (0, 1):
