@@ -31,6 +31,7 @@ from servoflow.drivers.units import JointUnits
 
 from service_rig import DaemonThread
 from test_bad_input_corpus import JSON_CORPUS  # the shared corpus of bad messages
+from tick_probe import TickProbe
 
 
 
@@ -159,32 +160,54 @@ def bad_for(robot: Robot) -> list[bytes]:
     return bad
 
 
+# A line the client starts and never finishes: served from the loop thread, a read that waited
+# for its end would hold the loop until the client went away.
+HALF_LINE = b'{"targets": {"elbow": '
+
+
 def test_bad_message_corpus_leaves_the_loop_running(robot: Robot) -> None:
     corpus = bad_for(robot)
     assert len(corpus) >= len(JSON_CORPUS) - 2
+    loop = robot.daemon.loop
+    assert loop is not None
     before_udp = robot.input_counts("udp")["rejected"]
-    before_tcp = robot.input_counts("tcp")["rejected"]
-    loop_before = robot.status()["loop"]
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        for data in corpus:
-            s.sendto(data, robot.addr["udp"])
-    with socket.create_connection(robot.addr["tcp"], timeout=2.0) as s:
-        lines = [data for data in corpus if b"\n" not in data and data.strip()]
-        s.sendall(b"".join(line + b"\n" for line in lines))
-        reader = s.makefile("rb")
-        replies = [json.loads(reader.readline()) for _ in lines]
-    assert all(r["ok"] is False and r["error"] for r in replies)
-    wait_for(lambda: robot.input_counts("udp")["rejected"] - before_udp == len(corpus), 5.0,
-             lambda: f"udp rejected {robot.input_counts('udp')['rejected'] - before_udp} of {len(corpus)}")
-    assert robot.input_counts("tcp")["rejected"] - before_tcp == len(lines)
-    # nothing of it reached a servo, and the loop kept ticking at its rate meanwhile
-    time.sleep(0.5)
-    # the achieved rate is measured over whole seconds (0 until the first one has passed:
-    # run alone, this test can get here within a second of the daemon's start)
-    wait_for(lambda: robot.status()["loop"]["achieved_hz"] > 0.0, 3.0, lambda: "a measured loop rate")
-    loop_after = robot.status()["loop"]
-    assert loop_after["ticks"] > loop_before["ticks"]
-    assert loop_after["achieved_hz"] == pytest.approx(robot.config.daemon.rate_hz, rel=0.1)
+    tcp_before = robot.input_counts("tcp")
+    probe = TickProbe().attach(loop)
+    try:
+        start = probe.mark()
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for data in corpus:
+                s.sendto(data, robot.addr["udp"])
+        with socket.create_connection(robot.addr["tcp"], timeout=2.0) as s:
+            lines = [data for data in corpus if b"\n" not in data and data.strip()]
+            s.sendall(b"".join(line + b"\n" for line in lines))
+            reader = s.makefile("rb")
+            replies = [json.loads(reader.readline()) for _ in lines]
+            assert all(r["ok"] is False and r["error"] for r in replies)
+            # Then the client starts a line and holds it back, the connection open: the loop
+            # ticks on meanwhile, counted in its own ticks however busy the host is (and its
+            # input pass, where it has one, reads the half line within a tick or two: the
+            # socket stays readable until it does).
+            held = probe.mark()
+            s.sendall(HALF_LINE)
+            wanted = math.ceil(0.25 * robot.config.daemon.rate_hz)
+            wait_for(lambda: probe.ticks - held >= wanted, 10.0,
+                     lambda: f"{probe.ticks - held} of {wanted} ticks while a client held a half line")
+            assert robot.input_counts("tcp")["connections"] == tcp_before["connections"] + 1  # still held
+        wait_for(lambda: robot.input_counts("udp")["rejected"] - before_udp == len(corpus), 5.0,
+                 lambda: f"udp rejected {robot.input_counts('udp')['rejected'] - before_udp} of {len(corpus)}")
+        assert robot.input_counts("tcp")["rejected"] - tcp_before["rejected"] == len(lines)
+        end = probe.mark()
+    finally:
+        probe.detach(loop)
+    # The loop kept its rate as far as the daemon decides it: no tick's own work (its input
+    # pass, where the loop thread serves the inputs, among it) took as long as a period. CPU
+    # time of the loop thread, so a loaded host (waiting for a core) cannot fail it.
+    cpu = probe.cpu_per_tick(start, end)
+    period = 1.0 / robot.config.daemon.rate_hz
+    assert len(cpu) >= wanted and cpu.max() < period, \
+        f"{len(cpu)} ticks, the costliest {cpu.max() * 1e3:.2f} ms of CPU (period {period * 1e3:.1f} ms)"
+    # nothing of it reached a servo
     for j in robot.status()["joints"]:
         assert j["min"] <= j["commanded"] <= j["max"]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
