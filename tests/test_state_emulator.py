@@ -31,6 +31,7 @@ from servoflow.drivers.units import JointUnits
 
 from service_rig import DaemonThread
 from test_loop_emulator import wait_for
+from tick_probe import TickProbe
 
 # A subscriber that stops reading is dropped after this much skipping (the default is 2 s).
 STUCK_AFTER = 0.3
@@ -255,24 +256,40 @@ def test_bad_requests_are_errors_naming_the_field(robot: StateRobot, msg: object
 
 
 def test_a_subscriber_that_never_reads_is_dropped_and_the_loop_keeps_ticking(robot: StateRobot) -> None:
+    loop = robot.daemon.loop
+    assert loop is not None
+    rate = robot.config.daemon.rate_hz
     before = robot.status()
-    t0 = time.monotonic()
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.connect(robot.addr["unix"])
+    probe = TickProbe().attach(loop)
     try:
-        sock.sendall(json.dumps({"subscribe": "state", "rate_hz": robot.config.daemon.rate_hz}).encode() + b"\n")
-        wait_for(lambda: robot.status()["joint_state"]["dropped"] > before["joint_state"]["dropped"], 10.0,
-                 lambda: f"not dropped: {robot.status()['state']}")
+        start = probe.mark()
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.connect(robot.addr["unix"])
+        try:
+            sock.sendall(json.dumps({"subscribe": "state", "rate_hz": rate}).encode() + b"\n")
+            wait_for(lambda: robot.status()["joint_state"]["dropped"] > before["joint_state"]["dropped"], 10.0,
+                     lambda: f"not dropped: {robot.status()['joint_state']}")
+            dropped_at = probe.mark()
+        finally:
+            sock.close()
     finally:
-        sock.close()
+        probe.detach(loop)
     after = robot.status()
-    elapsed = time.monotonic() - t0
     assert after["joint_state"]["subscribers"] == before["joint_state"]["subscribers"]
     unix = next(i for i in after["inputs"] if i["name"] == "unix")
     assert unix["clients_dropped"] >= 1
-    # the loop ticked on meanwhile (a blocked publisher or selector would have stalled it)
-    assert after["loop"]["ticks"] - before["loop"]["ticks"] >= 0.5 * robot.config.daemon.rate_hz * elapsed
+    # The loop ticked on while the client was stuck, counted in its own ticks (not against
+    # the wall clock, which a busy host stretches): a client is dropped after skipping more
+    # than STUCK_AFTER seconds of states at its rate, and each of those states came from a
+    # tick of its own. A publisher or selector blocked by the client would have stopped them.
+    skips = math.ceil(STUCK_AFTER * rate) + 1
+    assert dropped_at - start >= skips
+    # ... and the stuck client never made a tick's own work (the loop thread delivers the
+    # states where it serves the inputs) take as long as a period: CPU time, not wall time.
+    cpu = probe.cpu_per_tick(start, dropped_at)
+    assert cpu.max() < 1.0 / rate, \
+        f"the costliest of {len(cpu)} ticks took {cpu.max() * 1e3:.2f} ms of CPU (period {1e3 / rate:.1f} ms)"
 
 
 def test_status_counts_subscribers_and_messages(robot: StateRobot) -> None:
