@@ -11,9 +11,12 @@ is; tick counts say that it kept going while a client did its worst.
 """
 from __future__ import annotations
 
+import os
 import threading
 import time
 from array import array
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -31,10 +34,11 @@ class TickProbe:
         self.cpu = array("d")       # the loop thread's CPU time after the tick, seconds
         self.ticks = 0
         self.thread: int | None = None
+        self._outside = 0.0         # CPU time of the loop thread that is not the daemon's
 
     def on_tick(self, now: float) -> None:
         self.times.append(now)
-        self.cpu.append(time.thread_time())
+        self.cpu.append(time.thread_time() - self._outside)
         self.thread = threading.get_ident()
         self.ticks += 1
 
@@ -45,6 +49,16 @@ class TickProbe:
 
     def detach(self, loop: Any, timeout: float = 5.0) -> None:
         loop.submit(lambda: loop.tick_observers.remove(self.on_tick)).result(timeout)
+
+    @contextmanager
+    def outside(self) -> Iterator[None]:
+        """Leave the loop thread's CPU time in the block out of the ticks' (a bench's own
+        sampling, run on the loop thread between ticks)."""
+        t0 = time.thread_time()
+        try:
+            yield
+        finally:
+            self._outside += time.thread_time() - t0
 
     def mark(self) -> int:
         return self.ticks
@@ -57,3 +71,62 @@ class TickProbe:
         # next append fail
         cpu = np.array(self.cpu[max(0, start - 1): self.ticks if end is None else end])
         return np.diff(cpu)
+
+
+class BlockedMeter:
+    """How long the loop thread was off its CPU for reasons of its own, between its sleeps.
+
+    Installed as the loop's scheduler clock (:meth:`install`, on the loop thread): it passes
+    every call on, and around each ``sleep_until`` reads the thread's scheduler statistics
+    (Linux ``/proc/thread-self/schedstat``: CPU time and time spent runnable, waiting for a
+    CPU). Between the end of one sleep and the start of the next, the thread's wall time minus
+    both is time it spent blocked: in a system call that waited, on a lock, or for the
+    interpreter lock. Waiting for a CPU, which is what a busy host adds, is not part of it;
+    the loop's own sleep until its deadline is not either. :attr:`blocked` holds it per awake
+    stretch, in seconds (a late tick does not sleep, so a stretch may span several ticks).
+    """
+
+    PATH = "/proc/thread-self/schedstat"
+
+    def __init__(self, clock: Any) -> None:
+        self._clock = clock
+        self._fd = os.open(self.PATH, os.O_RDONLY)   # this thread's: opened on the loop thread
+        self.blocked = array("d")
+        self._awake_at = self._read()
+
+    @classmethod
+    def available(cls) -> bool:
+        return os.path.exists(cls.PATH)
+
+    @classmethod
+    def install(cls, loop: Any, timeout: float = 5.0) -> BlockedMeter:
+        def swap() -> BlockedMeter:
+            meter = cls(loop.scheduler.clock)
+            loop.scheduler.clock = meter
+            return meter
+        meter: BlockedMeter = loop.submit(swap).result(timeout)
+        return meter
+
+    def uninstall(self, loop: Any, timeout: float = 5.0) -> None:
+        def swap() -> None:
+            loop.scheduler.clock = self._clock
+            os.close(self._fd)
+        loop.submit(swap).result(timeout)
+
+    def _read(self) -> tuple[float, float, float]:
+        wall = time.monotonic()
+        run_ns, wait_ns, _slices = os.pread(self._fd, 128, 0).split()
+        return wall, int(run_ns) * 1e-9, int(wait_ns) * 1e-9
+
+    def monotonic(self) -> float:
+        return self._clock.monotonic()
+
+    def sleep_until(self, t: float) -> None:
+        wall, run, wait = self._read()
+        wall0, run0, wait0 = self._awake_at
+        self.blocked.append((wall - wall0) - (run - run0) - (wait - wait0))
+        self._clock.sleep_until(t)
+        self._awake_at = self._read()
+
+    def blocked_times(self) -> np.ndarray:
+        return np.array(self.blocked[:])
