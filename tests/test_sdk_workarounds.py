@@ -256,9 +256,13 @@ def test_late_reply_is_not_taken_as_the_next_answer() -> None:
         with open_bus("feetech-sts", emu.port, margin_s=0.02, scheduling_s=0.0, retries=0) as bus:
             bus.ping(1)
             emu.faults.delay_s = 0.1
+            replies = emu.traffic.replies
             with pytest.raises(BusTimeout):
                 bus.read_register(1, "present_temperature")  # 1 byte: 30 degrees C
-            time.sleep(0.15)  # the late reply is now waiting in the input buffer
+            # the late reply is now waiting in the input buffer (once the emulator sent it: on
+            # a busy machine its thread may send it well after the 0.1 s it was told)
+            wait_for(lambda: emu.traffic.replies > replies, timeout=5.0)
+            assert emu.traffic.replies == replies + 1
             emu.faults.delay_s = 0.0
             with emu.lock:
                 emu.servo(1).move_by_hand(1234)
