@@ -4,11 +4,12 @@ One daemon (two buses on two pseudo-terminals: a Dynamixel 2.0 arm and a Feetech
 real clock, bus worker threads, as in production) follows a sine stream while the phases
 below break things: replies dropped at 1 % and 10 %, corrupted at 1 %, one servo silent, a
 hardware error on one servo (then `reboot` over the control socket), the head adapter
-unplugged and replugged every 1.5 s. Throughout: no exception, the loop keeps ticking with
-bounded overruns, the healthy joints keep tracking, and every recovery starts from the
+unplugged and replugged every 1.5 s. Throughout: no exception, the loop keeps ticking and
+its own work per tick stays inside the period, the healthy joints keep tracking, and every recovery starts from the
 present position -- no goal step bigger than the follower itself makes.
 
-Timing claims stay loose on purpose (shared CI cores); bench/soak.py measures.
+No wall-clock rate claims (shared CI cores): the loop is judged by its ticks and its thread's
+CPU time per tick; bench/soak.py measures rates.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from servoflow.config.schema import BusConfig, DaemonConfig, JointConfig, RobotConfig
@@ -29,7 +31,8 @@ from servoflow.daemon.loop.targets import TargetMessage
 from servoflow.drivers.bus import open_bus
 from servoflow.drivers.sim.emulator import EmulatedRobot
 
-from service_rig import DELIVERY_SLACK_S, DaemonThread
+from service_rig import DaemonThread
+from tick_probe import TickProbe
 
 RATE = 250.0
 ARM = ("arm1", "arm2", "arm3")
@@ -54,18 +57,34 @@ def robot_config(tmp: Path) -> RobotConfig:
 
 @dataclass
 class Recorder:
-    """Every successful sync write, with its time (wraps the driver's write_positions)."""
+    """Every successful sync write: when it was written and the time of the tick whose goals
+    it carries (wraps the driver's write_positions and the worker's mailbox)."""
 
-    writes: list[tuple[float, dict[int, int]]] = field(default_factory=list)
+    writes: list[tuple[float, dict[int, int], float]] = field(default_factory=list)
+    _taken: threading.local = field(default_factory=threading.local)
 
     def wrap(self, bus: object) -> None:
         original = bus.write_positions  # type: ignore[attr-defined]
 
         def write_positions(goals: dict[int, int]) -> None:
             original(goals)
-            self.writes.append((time.monotonic(), dict(goals)))
+            now = time.monotonic()
+            # a write outside the worker (the start-up hold) carries what it has at once
+            self.writes.append((now, dict(goals), getattr(self._taken, "tick", now)))
 
         bus.write_positions = write_positions  # type: ignore[attr-defined]
+
+    def follow(self, mailbox: object) -> None:
+        """Note the tick time of the goals the worker takes, for the write that follows."""
+        original = mailbox.take  # type: ignore[attr-defined]
+
+        def take(*args: object, **kwargs: object) -> tuple[float, float] | None:
+            got = original(*args, **kwargs)
+            if got is not None:
+                self._taken.tick = got[1]
+            return got
+
+        mailbox.take = take  # type: ignore[attr-defined]
 
 
 class Rig:
@@ -85,6 +104,8 @@ class Rig:
         self.thread = self.runner.thread
         self.loop = self.daemon.loop
         assert self.loop is not None
+        for name, recorder in self.recorders.items():
+            recorder.follow(self.loop.workers[name].mailbox)
         self.supervisor = self.daemon.service.supervisor
         # judge the daemon's watchdog predicate as if WatchdogSec were 1 s (nothing is sent:
         # no NOTIFY_SOCKET here): an unplugged bus must not starve the watchdog
@@ -118,9 +139,15 @@ class Rig:
         return self.loop.ticks, self.loop.scheduler.overruns
 
     def goals(self, name: str, since: float) -> list[tuple[float, float]]:
+        """(write time, angle) of every goal written to ``name`` from ``since`` on."""
+        return [(t, a) for t, a, _tick in self.ticked_goals(name, since)]
+
+    def ticked_goals(self, name: str, since: float) -> list[tuple[float, float, float]]:
+        """(write time, angle, time of the tick that computed it) of every goal written to
+        ``name`` from ``since`` on."""
         j = self.config.joint(name)
         units = self.loop.units_of(name)
-        return [(t, units.from_ticks(g[j.id])) for t, g in self.recorders[j.bus].writes
+        return [(t, units.from_ticks(g[j.id]), tick) for t, g, tick in self.recorders[j.bus].writes
                 if t >= since and j.id in g]
 
     def state(self, name: str) -> str:
@@ -135,18 +162,29 @@ class Rig:
             time.sleep(0.02)
 
     def phase(self, seconds: float, healthy: tuple[str, ...]) -> None:
-        """Run for ``seconds``; the loop ticks, overruns stay bounded, ``healthy`` joints track."""
+        """Run for ``seconds`` (and at least as many ticks as that is at the loop's rate); the
+        loop ticks, its own work per tick stays inside the period, ``healthy`` joints track.
+
+        Counted in the loop's ticks and its thread's CPU time (tests/tick_probe.py), not in
+        ticks or overruns per second of wall time: on a shared machine a loop waiting for a
+        core misses deadlines that are not the faults' doing."""
         t_start = time.monotonic()
-        ticks0, over0 = self.ticks()
-        time.sleep(seconds)
-        ticks1, over1 = self.ticks()
+        expected = math.ceil(seconds * RATE)
+        probe = TickProbe().attach(self.loop)
+        try:
+            time.sleep(seconds)                 # the stream sweeps its sine meanwhile
+            self.wait(lambda: probe.ticks >= expected, 10.0 * seconds + 10.0,
+                      f"{expected} ticks (the loop stopped?)")
+        finally:
+            probe.detach(self.loop)
         assert not self.errors and self.thread.is_alive() and self.daemon.state == "running"
-        expected = seconds * RATE
-        assert ticks1 - ticks0 > 0.5 * expected, "the loop stopped keeping its rate"
-        assert over1 - over0 < 0.25 * expected + 10
+        ticks = probe.ticks
+        cpu = probe.cpu_per_tick()
+        slow = int(np.count_nonzero(cpu > 1.0 / RATE))
+        assert slow <= 0.01 * len(cpu), f"{slow} of {len(cpu)} ticks took a period of CPU or more"
         for name in healthy:
             got = self.goals(name, t_start)
-            assert len(got) > 0.3 * expected, f"{name}: only {len(got)} goals"
+            assert len(got) > 0.3 * ticks, f"{name}: only {len(got)} goals in {ticks} ticks"
             values = [a for _, a in got]
             # following the +-30 degree sine: the goals sweep a wide range
             assert max(values) - min(values) > 0.5 * AMPLITUDE * min(1.0, seconds * STREAM_HZ * 2), name
@@ -260,11 +298,14 @@ def test_every_recovery_starts_from_the_present_position(rig: Rig) -> None:
     period = 1.0 / RATE
     for name in ALL:
         restarts = [r.time for r in rig.supervisor.recoveries if r.joint == name]
-        goals = rig.goals(name, 0.0)
-        for (t0, a0), (t1, a1) in zip(goals, goals[1:]):
+        goals = rig.ticked_goals(name, 0.0)
+        for (t0, a0, k0), (t1, a1, k1) in zip(goals, goals[1:]):
             if any(t0 < t <= t1 for t in restarts):
                 continue              # the joint was stopped in between; checked below
-            assert abs(a1 - a0) <= MAX_SPEED * (t1 - t0 + DELIVERY_SLACK_S) + 0.5, (name, t0, a0, a1)
+            # against the time between the ticks that computed the two goals (the follower
+            # integrates each tick's measured period), not between their writes: a write
+            # delayed on a busy machine and the next on time would look like a jump
+            assert abs(a1 - a0) <= MAX_SPEED * (k1 - k0) + 0.5, (name, t0, k0, a0, k1, a1)
     for rec in rig.supervisor.recoveries:
         after = [a for t, a in rig.goals(rec.joint, rec.time)][:3]
         assert after, rec
