@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -27,6 +28,7 @@ from servoflow.drivers.sim.mock import MockBus
 
 from service_rig import DaemonThread, config, joint
 from test_bad_input_corpus import JSON_CORPUS
+from tick_probe import TickProbe
 
 JOINTS = ("shoulder", "elbow", "wrist")
 
@@ -60,8 +62,8 @@ class Live:
         self.ctl.settimeout(10.0)
         self.ctl.connect(self.ctl_path)
         self.ctl_lines = 0
-        self.start_ticks = self.daemon.loop.ticks if self.daemon.loop else 0
-        self.t0 = time.monotonic()
+        assert self.daemon.loop is not None
+        self.probe = TickProbe().attach(self.daemon.loop)   # the loop's ticks throughout
 
     def close(self) -> None:
         for s in (self.udp, self.tcp, self.unix, self.ctl):
@@ -201,20 +203,35 @@ def test_control_client_that_never_reads_is_dropped(live: Live) -> None:
 
 
 def test_after_fuzzing_everything_is_accounted_for_and_running(live: Live) -> None:
-    time.sleep(0.3)                                   # let the datagram backlog drain
+    def unaccounted() -> dict[str, int]:
+        stats = live.stats()
+        return {name: sent - stats[name]["accepted"] - stats[name]["rejected"]
+                for name, sent in live.sent.items()}
+
+    # the datagram backlog drains (however long a busy machine takes); then all is counted
+    deadline = time.monotonic() + 10.0
+    while any(unaccounted().values()) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not any(unaccounted().values()), (unaccounted(), live.stats())
     stats = live.stats()
-    for name, sent in live.sent.items():
-        s = stats[name]
-        assert s["accepted"] + s["rejected"] == sent, (name, s, sent)
     assert sum(stats[n]["rejected"] for n in live.sent) > 0
     assert not live.errors and live.thread.is_alive() and live.daemon.state == "running"
     loop = live.daemon.loop
     assert loop is not None
-    elapsed = time.monotonic() - live.t0
-    ticks = loop.ticks - live.start_ticks
-    # ticking, and not drowning in overruns (no tight wall-clock claim: shared CI cores)
-    assert ticks > 0.3 * elapsed * 250.0
-    assert loop.scheduler is not None and loop.scheduler.overruns < 0.3 * elapsed * 250.0 + 50
+    # Still ticking, and it kept its rate as far as the daemon decides it: the loop thread's
+    # own work took a period or more in hardly any tick of the whole fuzzing (CPU time, which
+    # a busy host does not stretch; ticks or overruns per wall second, which it does, are
+    # bench/ business).
+    probe = live.probe
+    now = probe.mark()
+    deadline = time.monotonic() + 10.0
+    while probe.ticks < now + 25 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert probe.ticks >= now + 25, "the loop stopped ticking"
+    cpu = probe.cpu_per_tick()
+    slow = int(np.count_nonzero(cpu > 1.0 / 250.0))
+    assert len(cpu) > 100 and slow <= 0.01 * len(cpu), \
+        f"{slow} of {len(cpu)} ticks took a period of CPU or more (costliest: {np.sort(cpu)[-10:] * 1e3} ms)"
     assert live.daemon.control.requests >= live.ctl_lines
     # the limits held through all of it
     goals = [v for w in live.daemon.buses["a"].sync_writes() for v in w.values.values()]
