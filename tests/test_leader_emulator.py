@@ -34,7 +34,7 @@ from servoflow.drivers.wire import wire_dxl1, wire_dxl2
 from servoflow.drivers.wire.codec import PacketParser
 from servoflow.drivers.wire.wire_packets import Instruction
 
-from service_rig import DELIVERY_SLACK_S, DaemonThread
+from service_rig import DaemonThread
 from test_loop_emulator import wait_for
 
 RATE = 250.0
@@ -134,6 +134,7 @@ class Pair:
         self.emulator.start()
         self.daemon = Daemon(self.config)
         self.runner = DaemonThread(self.daemon, seconds=120.0)
+        self.goal_log = GoalLog(self.daemon.loop, "elbow")
 
     def close(self) -> None:
         self.runner.stop()
@@ -163,9 +164,13 @@ class Pair:
     def goals_written(self, joint: str, since: float = 0.0) -> list[tuple[float, float]]:
         """Every goal the follower bus was sent for ``joint`` after ``since``, in order, with
         the time it arrived."""
+        units = self.units(joint)
+        return [(t, units.from_ticks(raw)) for t, raw in self.raw_goals_written(joint, since)]
+
+    def raw_goals_written(self, joint: str, since: float = 0.0) -> list[tuple[float, int]]:
+        """:meth:`goals_written` in servo ticks."""
         j = self.config.joint(joint)
         bus = self.emulator.buses[j.bus]
-        units = JointUnits(bus.servo(j.id).model, j.offset, j.invert)
         parser = PacketParser(bus.protocol, "instruction")
         out = []
         for record in list(bus.traffic.log):
@@ -175,9 +180,30 @@ class Pair:
                 if (record.time >= since and isinstance(packet, Instruction)
                         and packet.instruction == 0x83):
                     _address, _size, items = wire_dxl2.parse_sync_write(packet.params)
-                    out += [(record.time, units.from_ticks(int.from_bytes(d, "little")))
-                            for i, d in items if i == j.id]
+                    out += [(record.time, int.from_bytes(d, "little")) for i, d in items if i == j.id]
         return out
+
+    def units(self, joint: str) -> JointUnits:
+        j = self.config.joint(joint)
+        return JointUnits(self.emulator.buses[j.bus].servo(j.id).model, j.offset, j.invert)
+
+    def assert_no_jump(self, joint: str, since: float) -> None:
+        """No goal written for ``joint`` from ``since`` on moves it faster than the velocity
+        cap allows, judged where the goals are made: the loop's goal of every tick (noted on
+        the loop thread) moves by at most CAP x the time since the tick before, and the goals
+        on the wire are those, in order (a busy worker skips to the newest: the cap then holds
+        over the ticks it skipped). Not against the writes' arrival: on a busy machine a
+        write that came late and the next on time look like a full tick's move in no time."""
+        wire = [raw for _t, raw in self.raw_goals_written(joint, since)]
+        assert len(wire) > 10
+        made = self.goal_log.since(since - 1.0)   # the first write may carry an earlier tick
+        units = self.units(joint)
+        for (t1, a), (t2, b) in zip(made, made[1:]):
+            step = abs(units.from_ticks(b) - units.from_ticks(a))
+            assert step <= CAP * (t2 - t1) + 0.1, (t2 - t1, a, b)
+        values = iter(raw for _t, raw in made)
+        missing = [raw for raw in wire if not any(raw == v for v in values)]   # in order
+        assert not missing, f"goals on the wire that no tick made (in this order): {missing[:5]}"
 
     def wait_goal(self, joint: str, angle: float, tol: float = 0.5, timeout: float = 8.0) -> None:
         wait_for(lambda: abs(self.goal(joint) - angle) <= tol, timeout,
@@ -193,12 +219,21 @@ class Pair:
         return self.daemon.state_feed.get().doc["joints"][joint]
 
 
-def assert_no_jump(goals: list[tuple[float, float]]) -> None:
-    """Each write moves the goal by no more than the velocity cap allows since the one
-    before, give or take a late delivery."""
-    assert len(goals) > 10
-    for (t1, a), (t2, b) in zip(goals, goals[1:]):
-        assert abs(b - a) <= CAP * (t2 - t1 + DELIVERY_SLACK_S) + 0.1, (t2 - t1, a, b)
+class GoalLog:
+    """The goal (servo ticks) the loop made for one joint at every tick, with the tick's
+    time: a tick observer, so it runs on the loop thread right after the goals are posted."""
+
+    def __init__(self, loop: Any, joint: str) -> None:
+        self._loop = loop
+        self._k = loop.index(joint)
+        self.entries: deque[tuple[float, int]] = deque()
+        loop.submit(lambda: loop.tick_observers.append(self.on_tick)).result(5.0)
+
+    def on_tick(self, now: float) -> None:
+        self.entries.append((now, int(self._loop.ticks_out[self._k])))
+
+    def since(self, t: float) -> list[tuple[float, int]]:
+        return [e for e in list(self.entries) if e[0] >= t]
 
 
 @pytest.fixture(scope="module", params=["thread", "process"])
@@ -216,7 +251,7 @@ def test_follower_goals_track_the_leader_through_the_follower(pair: Pair) -> Non
     pair.wait_goal("elbow", 30.0)
     goals = pair.goals_written("elbow", since=t0)
     # a 30 deg hand move reaches the follower along its dynamics, within its velocity cap
-    assert_no_jump(goals)
+    pair.assert_no_jump("elbow", since=t0)
     assert len([g for _t, g in goals if 1.0 < g < 29.0]) >= 10
     assert pair.leader_status("elbow")["angle"] == pytest.approx(30.0, abs=0.2)
     assert pair.state("elbow")["leader"] == pytest.approx(30.0, abs=0.2)
@@ -261,7 +296,7 @@ def test_leader_unplugged_holds_and_replugged_does_not_jump(pair: Pair) -> None:
     assert servo.registers["torque_enable"] == 0
     pair.move_leader("elbow", -30.0)
     pair.wait_goal("elbow", -30.0)
-    assert_no_jump(pair.goals_written("elbow", since=t0))      # 60 deg away: no jump
+    pair.assert_no_jump("elbow", since=t0)                # 60 deg away: no jump
 
 
 def test_the_leader_bus_is_only_ever_read_and_torqued_off(pair: Pair) -> None:
@@ -311,7 +346,7 @@ def test_a_killed_leader_worker_process_is_reported_held_and_replaced_without_a_
     wait_for(lambda: servo.registers["torque_enable"] == 0, 5.0, lambda: "no torque off from the new worker")
     pair.move_leader("elbow", -20.0)
     pair.wait_goal("elbow", -20.0)
-    assert_no_jump(pair.goals_written("elbow", since=t0))      # 40 deg away: no jump
+    pair.assert_no_jump("elbow", since=t0)                # 40 deg away: no jump
     hand = next(b for b in pair.status()["buses"] if b["name"] == "hand")
     assert hand["up"] and hand["restarts"] == 1 and hand["reads"] > reads     # counts carried over
     assert worker.alive
