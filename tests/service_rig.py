@@ -107,12 +107,6 @@ def rig_for(cfg: RobotConfig, *, positions: dict[str, dict[int, int]] | None = N
     return Rig(loop, clock, buses, inbox, cfg, sup)
 
 
-#: How late a goal write may reach the emulated wire after its tick on a loaded 2-core host.
-#: Tests that check goal steps against the velocity cap use arrival times, so a late write
-#: followed by one on time looks like a short interval carrying a full tick's motion; a jump
-#: (a restart from a wrong position, a leader 60 deg away) is far above what this allows.
-DELIVERY_SLACK_S = 0.02
-
 
 class DaemonThread:
     """``daemon.run()`` on a background thread (as the tests drive a live daemon), started
