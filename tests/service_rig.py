@@ -107,7 +107,6 @@ def rig_for(cfg: RobotConfig, *, positions: dict[str, dict[int, int]] | None = N
     return Rig(loop, clock, buses, inbox, cfg, sup)
 
 
-
 class DaemonThread:
     """``daemon.run()`` on a background thread (as the tests drive a live daemon), started
     and waited for until it is running; exceptions out of ``run`` land in ``errors``."""
