@@ -12,7 +12,6 @@ is; tick counts say that it kept going while a client did its worst.
 from __future__ import annotations
 
 import os
-import threading
 import time
 from array import array
 from collections.abc import Iterator
@@ -30,16 +29,12 @@ class TickProbe:
     """
 
     def __init__(self) -> None:
-        self.times = array("d")     # the loop clock's tick time
-        self.cpu = array("d")       # the loop thread's CPU time after the tick, seconds
+        self.cpu = array("d")       # the loop thread's CPU time after each tick, seconds
         self.ticks = 0
-        self.thread: int | None = None
         self._outside = 0.0         # CPU time of the loop thread that is not the daemon's
 
     def on_tick(self, now: float) -> None:
-        self.times.append(now)
         self.cpu.append(time.thread_time() - self._outside)
-        self.thread = threading.get_ident()
         self.ticks += 1
 
     def attach(self, loop: Any, timeout: float = 5.0) -> TickProbe:
@@ -76,8 +71,8 @@ class TickProbe:
 class BlockedMeter:
     """How long the loop thread was off its CPU for reasons of its own, between its sleeps.
 
-    Installed as the loop's scheduler clock (:meth:`install`, on the loop thread): it passes
-    every call on, and around each ``sleep_until`` reads the thread's scheduler statistics
+    Made on the loop thread and put in place of the loop's scheduler clock: it passes every
+    call on to ``clock``, and around each ``sleep_until`` reads the thread's scheduler statistics
     (Linux ``/proc/thread-self/schedstat``: CPU time and time spent runnable, waiting for a
     CPU). Between the end of one sleep and the start of the next, the thread's wall time minus
     both is time it spent blocked: in a system call that waited, on a lock, or for the
@@ -98,20 +93,8 @@ class BlockedMeter:
     def available(cls) -> bool:
         return os.path.exists(cls.PATH)
 
-    @classmethod
-    def install(cls, loop: Any, timeout: float = 5.0) -> BlockedMeter:
-        def swap() -> BlockedMeter:
-            meter = cls(loop.scheduler.clock)
-            loop.scheduler.clock = meter
-            return meter
-        meter: BlockedMeter = loop.submit(swap).result(timeout)
-        return meter
-
-    def uninstall(self, loop: Any, timeout: float = 5.0) -> None:
-        def swap() -> None:
-            loop.scheduler.clock = self._clock
-            os.close(self._fd)
-        loop.submit(swap).result(timeout)
+    def close(self) -> None:
+        os.close(self._fd)
 
     def _read(self) -> tuple[float, float, float]:
         wall = time.monotonic()

@@ -46,10 +46,13 @@ def probed(daemon_class: type, probe: TickProbe, meters: list[BlockedMeter]) -> 
     statistics, a :class:`BlockedMeter`) from its first tick; the bench's own sampling, run on
     the loop thread after each tick, is left out of the ticks' CPU time."""
 
+    installed: list[bool] = []
+
     class Probed(daemon_class):  # type: ignore[misc, valid-type]
         def run(self, *, seconds: float | None = None, on_tick: Callable[[], None] | None = None) -> str:
             def tick() -> None:
-                if probe.thread is None and not probe.ticks:
+                if not installed:
+                    installed.append(True)
                     loop = self.loop
                     loop.tick_observers.append(probe.on_tick)     # on the loop thread: no race
                     if BlockedMeter.available():
@@ -70,7 +73,11 @@ def test_ci_soak(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(soak, "Daemon", probed(soak.Daemon, probe, meters))
     # the watchdog's verdict without its share of missed deadlines (judged below, by cost)
     monkeypatch.setattr(soak, "LoopHealth", functools.partial(LoopHealth, max_overrun_fraction=1.0))
-    r = soak.run_soak(SECONDS, rate=RATE, watchdog=5.0, sample=2.0, warmup=min(10.0, SECONDS / 4))
+    try:
+        r = soak.run_soak(SECONDS, rate=RATE, watchdog=5.0, sample=2.0, warmup=min(10.0, SECONDS / 4))
+    finally:
+        for meter in meters:
+            meter.close()
     print("\n" + r.table())
     period = 1.0 / RATE
     assert r.watchdog_misses == 0, (r.problems, r.table())
