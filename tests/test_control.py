@@ -293,8 +293,15 @@ def test_daemon_status_and_set_over_the_socket(tmp_path: Path) -> None:
             replies = _lines(client, 2)
         assert replies[0] == {"ok": True}
         assert replies[1]["ok"] is False and "knee" in replies[1]["error"]
-        time.sleep(0.3)
-        status = request(sock_path, {"cmd": "status"})["status"]
+        # the loop takes the target at its next tick (waited for, not slept for: a busy
+        # machine may take longer)
+        deadline = time.monotonic() + 5.0
+        while True:
+            status = request(sock_path, {"cmd": "status"})["status"]
+            if (status["joints"][0]["target"] == 30.0 and status["loop"]["ticks"] > 10) \
+                    or time.monotonic() > deadline:
+                break
+            time.sleep(0.02)
         assert status["state"] == "running"
         assert status["joints"][0]["target"] == 30.0
         assert status["loop"]["ticks"] > 10

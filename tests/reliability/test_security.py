@@ -96,7 +96,9 @@ def test_caps_on_size_connections_and_rate(tmp_path: Path) -> None:
         assert s["rejected_by"].get("size", 0) + s["rejected_by"].get("rate", 0) >= s["rate_limited"]
         assert not marker.exists()
         conns = [socket.create_connection(live.addr["tcp"], timeout=2.0) for _ in range(3)]
-        time.sleep(0.3)
+        deadline = time.monotonic() + 5.0      # the input thread takes them (a busy host: later)
+        while live.stats("tcp")["connections_refused"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert live.stats("tcp")["connections_refused"] >= 1
         assert live.stats("tcp")["connections"] <= 2
         for c in conns:
