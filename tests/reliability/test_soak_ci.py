@@ -90,6 +90,7 @@ def test_ci_soak(monkeypatch: pytest.MonkeyPatch) -> None:
     assert len(cpu) >= 0.5 * r.ticks
     over = int(np.count_nonzero(cpu > period))
     report = _cost_report(cpu, meters, period)
+    print(report)
     assert over <= 0.01 * len(cpu), report
     assert cpu.mean() < 0.5 * period, report
     if meters:
