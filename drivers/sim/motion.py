@@ -262,6 +262,9 @@ class ServoMotion:
         """The substeps of :meth:`step` under position control: the same arithmetic as
         :meth:`_settled` and :meth:`_integrate_position`, inlined. The emulator steps every
         servo for every packet, so this loop is most of a robot's emulator's CPU."""
+        if self.torque and not self.blocked and self.obstacle is None:
+            self._track_goal(dt)
+            return
         # The speed and acceleration limits hold for the whole step (registers change
         # between steps): worked out once, not per substep.
         vmax, amax = self.max_velocity, self.max_acceleration
@@ -279,6 +282,47 @@ class ServoMotion:
             h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
             self._integrate_position(h, vmax, amax)
             remaining -= h
+
+    def _track_goal(self, dt: float) -> None:
+        """:meth:`_step_position` for a free horn with torque on (no obstacle, not blocked),
+        the emulator's every step: :meth:`_integrate_position`'s arithmetic, operation for
+        operation, on locals, so the results are the same to the bit."""
+        goal = self._goal
+        at_goal = float(goal)
+        position, velocity, acceleration = self.position, self.velocity, self.acceleration
+        multi_turn, top = self.multi_turn, self._top_tick
+        vmax = amax = 0.0
+        limits = False
+        remaining = dt
+        while remaining > 1e-12:
+            if velocity == 0.0 and position == at_goal:
+                velocity = acceleration = 0.0
+                break
+            if not limits:  # only for a horn that moves
+                vmax, amax, limits = self.max_velocity, self.max_acceleration, True
+            h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
+            distance = goal - position
+            along = velocity if distance > 0 else -velocity
+            rest = abs(distance) - 0.5 * along * h
+            brake = 0.5 * (math.sqrt(amax * amax * h * h + 8.0 * amax * rest) - amax * h) if rest > 0 else 0.0
+            wanted = math.copysign(brake if brake < vmax else vmax, distance)
+            reach = amax * h
+            dv = wanted - velocity
+            dv = dv if dv < reach else reach
+            dv = dv if dv > -reach else -reach
+            v_new = velocity + dv
+            new_pos = position + 0.5 * (velocity + v_new) * h
+            acceleration = dv / h
+            if (goal - new_pos) * distance <= 0.0:
+                new_pos = at_goal
+                v_new = 0.0
+            velocity = v_new
+            if multi_turn:
+                position = self._bound_horn(new_pos)
+            else:
+                position = 0.0 if new_pos <= 0.0 else new_pos if new_pos <= top else top
+            remaining -= h
+        self.position, self.velocity, self.acceleration = position, velocity, acceleration
 
     def _settled(self) -> bool:
         if not self.torque or self.blocked or (self.pressing and self.velocity == 0.0):
