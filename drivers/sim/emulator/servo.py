@@ -101,6 +101,12 @@ _MODE_PHYSICS: dict[str, tuple[str, bool]] = {
 _FULL_PWM = 885
 
 
+#: a register of a plain span (EmulatedServo._plain_span): name, its bytes' place in the
+#: write (start, stop), the register, whether its value needs from_raw (signed, a sign bit,
+#: four bytes), its range (lo, hi) and the values it takes (None: any in range)
+_PlainRegister = tuple[str, int, int, Register, bool, int, int, "frozenset[int] | None"]
+
+
 @dataclass(frozen=True)
 class ReadResult:
     outcome: Outcome
@@ -140,7 +146,7 @@ class EmulatedServo:
         self._pinned: dict[str, int] = {}
         self._values: dict[str, int] = {}      # decoded register values, kept in step with memory
         self._touch_cache: dict[tuple[int, int], list[Register]] = {}
-        self._plain_cache: dict[tuple[int, int], tuple[Register, ...]] = {}
+        self._plain_cache: dict[tuple[int, int], tuple[_PlainRegister, ...]] = {}
         self._build_readings()
         self._build_rules()
         self._time = clock_start
@@ -342,17 +348,18 @@ class EmulatedServo:
         """A Write (or the share of a Sync/Bulk Write) from the host."""
         plain = self._plain_span(address, len(data))
         if plain:
-            return self._plain_write(plain, address, bytes(data))
+            return self._plain_write(plain, bytes(data))
         outcome, staged = self._stage_host_write(address, bytes(data))
         if outcome is Outcome.OK and staged:
             self._commit(staged)
         return outcome
 
-    def _plain_span(self, address: int, length: int) -> tuple[Register, ...]:
+    def _plain_span(self, address: int, length: int) -> tuple[_PlainRegister, ...]:
         """The registers of a span every write to which :meth:`_stage_write` and
         :meth:`_commit` treat alike whatever the servo's state: whole writable RAM registers,
-        no indirect data byte, no Lock or torque rule that could refuse them. Empty for any
-        other span. Cached per span: the host writes the same goal span every tick."""
+        no indirect data byte, no Lock or torque rule that could refuse them, each with what
+        :meth:`_plain_write` needs of it. Empty for any other span. Cached per span: the host
+        writes the same goal span every tick."""
         found = self._plain_cache.get((address, length))
         if found is None:
             found = ()
@@ -362,7 +369,9 @@ class EmulatedServo:
             if touched and not self._indirect_slots(address, length) and all(
                     r.writable and not r.eeprom and address <= r.address and r.end <= end
                     and self._always_writable(r) for r in touched):
-                found = tuple(touched)
+                found = tuple((r.name, r.address - address, r.end - address, r,
+                               r.signed or r.sign_bit is not None or r.size == 4, *self._bounds[r.name],
+                               self._allowed.get(r.name)) for r in touched)
             self._plain_cache[(address, length)] = found
         return found
 
@@ -372,19 +381,30 @@ class EmulatedServo:
             return r.name not in self._torque_off_only
         return self.rules.lock_defers_saving or self.rules.lock_spares is None
 
-    def _plain_write(self, registers: tuple[Register, ...], address: int, data: bytes) -> Outcome:
+    def _plain_write(self, registers: tuple[_PlainRegister, ...], data: bytes) -> Outcome:
         """A write of a span :meth:`_plain_span` vouches for: the values, the firmware's
-        checks and the commit, as the general path does them."""
+        checks (:meth:`_validate`'s, in its order) and the commit, as the general path does
+        them. The goal sync write of every tick comes this way, once per servo."""
         order = self._order
-        values = {r.name: from_raw(r, unpack_raw(data[r.address - address : r.end - address], order))
-                  for r in registers}
-        outcome = self._validate(values)
-        if outcome is Outcome.OK:
-            for r in registers:
-                self._store(r, values[r.name])
-            for name, value in values.items():
+        decoded: list[tuple[str, Register, int]] = []
+        for name, start, stop, r, converted, lo, hi, allowed in registers:
+            chunk = data[start:stop]
+            value = from_raw(r, unpack_raw(chunk, order)) if converted else int.from_bytes(chunk, order)
+            if not lo <= value <= hi or (allowed is not None and value not in allowed):
+                return Outcome.RANGE
+            decoded.append((name, r, value))
+        if self._goal_limited:  # Dynamixel: a goal is checked against the limits in this write too
+            outcome = self._validate({name: value for name, _r, value in decoded})
+            if outcome is not Outcome.OK:
+                return outcome
+        for _name, r, value in decoded:
+            self._store(r, value)
+        for name, _r, value in decoded:
+            if name == "goal_position":
+                self._apply_goal(value, from_host=True)
+            else:
                 self._apply(name, value, from_host=True)
-        return outcome
+        return Outcome.OK
 
     def reg_write(self, address: int, data: bytes) -> Outcome:
         """Reg Write: checked now, applied by the next Action."""
@@ -531,10 +551,12 @@ class EmulatedServo:
         self._store(self._reg(name), value)
 
     def _store(self, r: Register, value: int) -> None:
-        if type(value) is int and 0 <= value <= r.max_value and r.size != 4:
-            # What to_raw and pack_raw give for it, without their checks: every present
-            # value is stored on every read, every goal on every write.
-            self.memory[r.address : r.end] = value.to_bytes(r.size, self._order)
+        # The register's end and largest value, looked up rather than computed (properties):
+        # every present value changed is stored on every read, every goal on every write.
+        end, top = self._extents[r.name]
+        if type(value) is int and 0 <= value <= top and r.size != 4:
+            # What to_raw and pack_raw give for it, without their checks.
+            self.memory[r.address : end] = value.to_bytes(r.size, self._order)
         else:
             self.memory[r.address : r.end] = pack_raw(to_raw(r, value), r.size, self._order)
         self._values[r.name] = value
@@ -721,6 +743,7 @@ class EmulatedServo:
         """Per-register value rules, computed once per servo."""
         rules = self.rules
         self._bounds = {name: (r.min_value, r.max_value) for name, r in self.model.registers.items()}
+        self._extents = {name: (r.end, r.max_value) for name, r in self.model.registers.items()}
         allowed: dict[str, frozenset[int]] = {
             "id": frozenset(range(self.family.max_id + 1)),
             "baud_rate": frozenset(self.model.baud_codes),
@@ -731,6 +754,7 @@ class EmulatedServo:
             allowed["operating_mode"] = frozenset(self.model.operating_modes.values())
         self._allowed = {name: values for name, values in allowed.items() if self.model.has(name)}
         self._goal_limited = rules.goal_limited and self.model.has("min_position_limit")
+        self._goal_clamped = rules.goal_clamped and self.model.has("min_position_limit")
         self._torque_off_only = frozenset(n for n in self.model.registers if n.startswith("indirect_address_"))
 
     def _commit(self, values: Mapping[str, int]) -> None:
@@ -766,10 +790,7 @@ class EmulatedServo:
             else:
                 self._set_torque(bool(value))
         elif name == "goal_position":
-            m.goal = round(self._horn_from_present(self._clamped_goal(value)))
-            if from_host and self.rules.torque_on_goal and not m.torque and not self._shutdown:
-                # Protocol 1.0 and Feetech STS firmware switch torque on when a goal is written.
-                self._set_torque(True)
+            self._apply_goal(value, from_host=from_host)
         elif name == "operating_mode":
             self._set_mode(value)
         elif name == "goal_velocity":
@@ -792,6 +813,22 @@ class EmulatedServo:
             m.position = m._bound_horn(self._horn_from_present(value))
         elif name in ("shutdown", "unloading_condition"):
             self._check_shutdown()
+
+    def _apply_goal(self, value: int, *, from_host: bool) -> None:
+        """Goal Position into the motion model: clamped (Feetech), turned into a horn
+        position (:meth:`_horn_from_present` written out: every goal write of every servo
+        comes here)."""
+        m = self.motion
+        if self._goal_clamped:
+            lo, hi = self._get("min_position_limit"), self._get("max_position_limit")
+            if not lo == hi == 0:
+                value = max(lo, min(hi, value))
+        rules = self.rules
+        horn = value - rules.homing_offset_sign * self._get("homing_offset") if self._has_offset else value
+        m.goal = round(horn % self.model.resolution if rules.offset_wraps else horn)
+        if from_host and rules.torque_on_goal and not m.torque and not self._shutdown:
+            # Protocol 1.0 and Feetech STS firmware switch torque on when a goal is written.
+            self._set_torque(True)
 
     def _mode_name(self, value: int) -> str:
         for name, code in self.model.operating_modes.items():
@@ -831,15 +868,6 @@ class EmulatedServo:
                 allowed = min(allowed, self._get("max_torque"))
             cap *= min(1.0, allowed / full)
         self.motion.torque_cap = cap
-
-    def _clamped_goal(self, value: int) -> int:
-        """Feetech clamps a goal into its angle limits (both 0: no limits)."""
-        if not (self.rules.goal_clamped and self.model.has("min_position_limit")):
-            return value
-        lo, hi = self._get("min_position_limit"), self._get("max_position_limit")
-        if lo == hi == 0:
-            return value
-        return max(lo, min(hi, value))
 
     def _set_torque(self, on: bool) -> None:
         if on and self._shutdown:
