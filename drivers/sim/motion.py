@@ -245,7 +245,10 @@ class ServoMotion:
         if dt <= 0.0:
             return
         if self.control == "position":
-            self._step_position(dt)
+            if self.torque and not self.blocked and self.obstacle is None:
+                self._track_goal(dt)
+            else:
+                self._step_position(dt)
         else:
             remaining = dt
             while remaining > 1e-12:
@@ -260,11 +263,8 @@ class ServoMotion:
 
     def _step_position(self, dt: float) -> None:
         """The substeps of :meth:`step` under position control: the same arithmetic as
-        :meth:`_settled` and :meth:`_integrate_position`, inlined. The emulator steps every
-        servo for every packet, so this loop is most of a robot's emulator's CPU."""
-        if self.torque and not self.blocked and self.obstacle is None:
-            self._track_goal(dt)
-            return
+        :meth:`_settled` and :meth:`_integrate_position`, inlined. A free horn with torque
+        on takes :meth:`_track_goal` instead."""
         # The speed and acceleration limits hold for the whole step (registers change
         # between steps): worked out once, not per substep.
         vmax, amax = self.max_velocity, self.max_acceleration
@@ -286,12 +286,14 @@ class ServoMotion:
     def _track_goal(self, dt: float) -> None:
         """:meth:`_step_position` for a free horn with torque on (no obstacle, not blocked),
         the emulator's every step: :meth:`_integrate_position`'s arithmetic, operation for
-        operation, on locals, so the results are the same to the bit."""
+        operation, on locals, so the results are the same to the bit. The products of the
+        acceleration limit and a full substep are taken once per step."""
         goal = self._goal
         at_goal = float(goal)
         position, velocity, acceleration = self.position, self.velocity, self.acceleration
         multi_turn, top = self.multi_turn, self._top_tick
-        vmax = amax = 0.0
+        sqrt, copysign = math.sqrt, math.copysign
+        vmax = amax = amax8 = full_reach = full_reach2 = 0.0
         limits = False
         remaining = dt
         while remaining > 1e-12:
@@ -300,13 +302,19 @@ class ServoMotion:
                 break
             if not limits:  # only for a horn that moves
                 vmax, amax, limits = self.max_velocity, self.max_acceleration, True
-            h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
+                amax8 = 8.0 * amax
+                full_reach = amax * SUBSTEP_S
+                full_reach2 = amax * amax * SUBSTEP_S * SUBSTEP_S
+            if SUBSTEP_S < remaining:
+                h, reach, reach2 = SUBSTEP_S, full_reach, full_reach2
+            else:
+                h = remaining
+                reach, reach2 = amax * h, amax * amax * h * h
             distance = goal - position
             along = velocity if distance > 0 else -velocity
             rest = abs(distance) - 0.5 * along * h
-            brake = 0.5 * (math.sqrt(amax * amax * h * h + 8.0 * amax * rest) - amax * h) if rest > 0 else 0.0
-            wanted = math.copysign(brake if brake < vmax else vmax, distance)
-            reach = amax * h
+            brake = 0.5 * (sqrt(reach2 + amax8 * rest) - reach) if rest > 0 else 0.0
+            wanted = copysign(brake if brake < vmax else vmax, distance)
             dv = wanted - velocity
             dv = dv if dv < reach else reach
             dv = dv if dv > -reach else -reach

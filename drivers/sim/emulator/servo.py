@@ -219,13 +219,28 @@ class EmulatedServo:
         reboot or :meth:`clear_hardware_error`, and the physics sets them again if the
         cause is still there."""
         m = self.motion
-        limit = self._get("temperature_limit") if self._has_temperature_limit else 0
+        # The common case, on every step of every servo: the registers' decoded values
+        # looked up directly (_get only for one not decoded yet).
+        values = self._values
+        limit = 0
+        if self._has_temperature_limit:
+            limit = values.get("temperature_limit")
+            if limit is None:
+                limit = self._get("temperature_limit")
         hot = bool(limit) and m.temperature >= limit
-        level, after = self._overload_rule()
+        # Overload trips at (fraction of full load, seconds): Feetech's Overload Torque and
+        # Protection Time registers where the model has them, else the model's table.
+        if self._has_overload_registers:
+            torque, hundredths = values.get("overload_torque"), values.get("protection_time")
+            if torque is None or hundredths is None:
+                torque, hundredths = self._get("overload_torque"), self._get("protection_time")
+            level, after = torque / 100.0, hundredths * 0.01
+        else:
+            level, after = self.model.overload_load, self.model.overload_after_s
         self._overloaded_for = self._overloaded_for + dt if m.torque and abs(m.load) >= level else 0.0
         overload = self._overloaded_for >= after
         if not (hot or overload):
-            return      # the common case, on every packet for every servo
+            return
         words = [word for word, on in (("overheating", hot), ("overload", overload)) if on]
         by_word = {word: bit for bit, word in self.model.hardware_error_bits.items()}
         bits = 0
@@ -239,13 +254,6 @@ class EmulatedServo:
             if self.model.has("hardware_error_status"):
                 self._put("hardware_error_status", self._hardware_error)
             self._check_shutdown()
-
-    def _overload_rule(self) -> tuple[float, float]:
-        """(fraction of full load, seconds) that trip overload: Feetech's Overload Torque and
-        Protection Time registers where the model has them, else the model's table."""
-        if self._has_overload_registers:
-            return self._get("overload_torque") / 100.0, self._get("protection_time") * 0.01
-        return self.model.overload_load, self.model.overload_after_s
 
     def set_obstacle(self, degrees: float | None) -> None:
         """A hard stop where Present Position reads ``degrees`` from the model's centre tick
