@@ -137,7 +137,17 @@ class ServoMotion:
 
     @goal.setter
     def goal(self, ticks: int) -> None:
-        self._goal = round(self._clamp(float(ticks)))
+        # Into the goal range, then the horn's range (every goal write of every servo
+        # comes here): min and max written as conditionals, the same results.
+        ticks = float(ticks)
+        high, low = self.max_position, self.min_position
+        ticks = ticks if ticks < high else high
+        ticks = ticks if ticks > low else low
+        if self.multi_turn:
+            self._goal = round(self._bound_horn(ticks))
+        else:
+            top = self._top_tick
+            self._goal = round(0.0 if ticks <= 0.0 else ticks if ticks <= top else top)
 
     def set_limits(self, min_position: float, max_position: float) -> None:
         """Range goals are clamped into (horn ticks). The horn itself is left where it is."""
@@ -288,8 +298,8 @@ class ServoMotion:
         the emulator's every step: :meth:`_integrate_position`'s arithmetic, operation for
         operation, on locals, so the results are the same to the bit. The products of the
         acceleration limit and a full substep are taken once per step."""
-        goal = self._goal
-        at_goal = float(goal)
+        # Float arithmetic throughout (float - float is the interpreter's fast path).
+        at_goal = float(self._goal)
         position, velocity, acceleration = self.position, self.velocity, self.acceleration
         multi_turn, top = self.multi_turn, self._top_tick
         sqrt, copysign = math.sqrt, math.copysign
@@ -310,10 +320,10 @@ class ServoMotion:
             else:
                 h = remaining
                 reach, reach2 = amax * h, amax * amax * h * h
-            distance = goal - position
-            along = velocity if distance > 0 else -velocity
+            distance = at_goal - position     # as goal - position: the int goal is exact as a float
+            along = velocity if distance > 0.0 else -velocity
             rest = abs(distance) - 0.5 * along * h
-            brake = 0.5 * (sqrt(reach2 + amax8 * rest) - reach) if rest > 0 else 0.0
+            brake = 0.5 * (sqrt(reach2 + amax8 * rest) - reach) if rest > 0.0 else 0.0
             wanted = copysign(brake if brake < vmax else vmax, distance)
             dv = wanted - velocity
             dv = dv if dv < reach else reach
@@ -321,7 +331,7 @@ class ServoMotion:
             v_new = velocity + dv
             new_pos = position + 0.5 * (velocity + v_new) * h
             acceleration = dv / h
-            if (goal - new_pos) * distance <= 0.0:
+            if (at_goal - new_pos) * distance <= 0.0:
                 new_pos = at_goal
                 v_new = 0.0
             velocity = v_new
@@ -431,10 +441,6 @@ class ServoMotion:
             error_deg = (self._goal - self.position) / self.units.ticks_per_deg
             return max(-1.0, min(1.0, error_deg / STALL_ERROR_DEG))
         return max(-1.0, min(1.0, self._drive_velocity() / self.no_load_velocity))
-
-    def _clamp(self, ticks: float) -> float:
-        """A goal, into the goal range and the horn's range."""
-        return self._bound_horn(max(self.min_position, min(self.max_position, ticks)))
 
     def _bound_horn(self, ticks: float) -> float:
         """Where the horn can be: one turn, or +-256 turns in multi-turn modes."""

@@ -102,9 +102,10 @@ _FULL_PWM = 885
 
 
 #: a register of a plain span (EmulatedServo._plain_span): name, its bytes' place in the
-#: write (start, stop), the register, whether its value needs from_raw (signed, a sign bit,
-#: four bytes), its range (lo, hi) and the values it takes (None: any in range)
-_PlainRegister = tuple[str, int, int, Register, bool, int, int, "frozenset[int] | None"]
+#: write (start, stop), the register, whether its value needs from_raw (signed, four bytes),
+#: its sign-magnitude sign bit's mask (0: none), its range (lo, hi) and the values it takes
+#: (None: any in range)
+_PlainRegister = tuple[str, int, int, Register, bool, int, int, int, "frozenset[int] | None"]
 
 
 @dataclass(frozen=True)
@@ -377,8 +378,8 @@ class EmulatedServo:
             if touched and not self._indirect_slots(address, length) and all(
                     r.writable and not r.eeprom and address <= r.address and r.end <= end
                     and self._always_writable(r) for r in touched):
-                found = tuple((r.name, r.address - address, r.end - address, r,
-                               r.signed or r.sign_bit is not None or r.size == 4, *self._bounds[r.name],
+                found = tuple((r.name, r.address - address, r.end - address, r, r.signed or r.size == 4,
+                               0 if r.sign_bit is None else 1 << r.sign_bit, *self._bounds[r.name],
                                self._allowed.get(r.name)) for r in touched)
             self._plain_cache[(address, length)] = found
         return found
@@ -395,9 +396,14 @@ class EmulatedServo:
         them. The goal sync write of every tick comes this way, once per servo."""
         order = self._order
         decoded: list[tuple[str, Register, int]] = []
-        for name, start, stop, r, converted, lo, hi, allowed in registers:
+        for name, start, stop, r, converted, sign, lo, hi, allowed in registers:
             chunk = data[start:stop]
-            value = from_raw(r, unpack_raw(chunk, order)) if converted else int.from_bytes(chunk, order)
+            if converted:
+                value = from_raw(r, unpack_raw(chunk, order))
+            else:
+                value = int.from_bytes(chunk, order)
+                if value & sign:  # from_raw's sign-magnitude case
+                    value = -(value & ~sign)
             if not lo <= value <= hi or (allowed is not None and value not in allowed):
                 return Outcome.RANGE
             decoded.append((name, r, value))
@@ -827,12 +833,18 @@ class EmulatedServo:
         position (:meth:`_horn_from_present` written out: every goal write of every servo
         comes here)."""
         m = self.motion
+        get = self._values.get
         if self._goal_clamped:
-            lo, hi = self._get("min_position_limit"), self._get("max_position_limit")
+            lo, hi = get("min_position_limit"), get("max_position_limit")
+            if lo is None or hi is None:
+                lo, hi = self._get("min_position_limit"), self._get("max_position_limit")
             if not lo == hi == 0:
                 value = max(lo, min(hi, value))
         rules = self.rules
-        horn = value - rules.homing_offset_sign * self._get("homing_offset") if self._has_offset else value
+        horn = value
+        if self._has_offset:
+            offset = get("homing_offset")
+            horn = value - rules.homing_offset_sign * (self._get("homing_offset") if offset is None else offset)
         m.goal = round(horn % self.model.resolution if rules.offset_wraps else horn)
         if from_host and rules.torque_on_goal and not m.torque and not self._shutdown:
             # Protocol 1.0 and Feetech STS firmware switch torque on when a goal is written.
