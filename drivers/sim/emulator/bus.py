@@ -25,6 +25,7 @@ from collections import Counter, deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import NamedTuple
 
 from servoflow.drivers.sim.emulator.faults import FaultConfig, FaultCounters, apply_faults
 from servoflow.drivers.sim.emulator.firmware import Firmware, Reply, firmware_for
@@ -40,8 +41,9 @@ log = logging.getLogger(__name__)
 BITS_PER_BYTE = 10  # start + 8 data + stop
 
 
-@dataclass(frozen=True)
-class TrafficRecord:
+class TrafficRecord(NamedTuple):
+    """One crossing of the pty (a named tuple: one is made for every read and every reply)."""
+
     time: float        # time.monotonic() when the bytes crossed the pty
     direction: str     # "host" (instruction from the host) or "servo" (status to the host)
     data: bytes

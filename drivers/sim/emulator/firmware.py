@@ -9,8 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 from servoflow.drivers.families import family as family_entry
 from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome, ServoRules
@@ -22,9 +21,8 @@ from servoflow.drivers.wire.wire_packets import CorruptPacket, Instruction, Pars
 BROADCAST_ID = 0xFE
 
 
-@dataclass(frozen=True)
-class Reply:
-    """Bytes one servo puts on the wire.
+class Reply(NamedTuple):
+    """Bytes one servo puts on the wire (a named tuple: one is made for every status packet).
 
     ``follows``: continues the previous reply without its own return delay (the later
     devices' parts of a Fast Sync/Bulk Read reply).

@@ -28,6 +28,7 @@ import logging
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from servoflow.drivers.families import family as family_entry
 from servoflow.drivers.sim.motion import ServoMotion
@@ -108,8 +109,9 @@ _FULL_PWM = 885
 _PlainRegister = tuple[str, int, int, Register, bool, int, int, int, "frozenset[int] | None"]
 
 
-@dataclass(frozen=True)
-class ReadResult:
+class ReadResult(NamedTuple):
+    """What a read gets (a named tuple: one is made for every servo's share of every read)."""
+
     outcome: Outcome
     data: bytes = b""
 
@@ -395,25 +397,33 @@ class EmulatedServo:
         checks (:meth:`_validate`'s, in its order) and the commit, as the general path does
         them. The goal sync write of every tick comes this way, once per servo."""
         order = self._order
-        decoded: list[tuple[str, Register, int]] = []
+        # (name, register, value, the bytes that store it or None: ask _store)
+        decoded: list[tuple[str, Register, int, bytes | None]] = []
         for name, start, stop, r, converted, sign, lo, hi, allowed in registers:
-            chunk = data[start:stop]
+            chunk: bytes | None = data[start:stop]
             if converted:
                 value = from_raw(r, unpack_raw(chunk, order))
+                chunk = None
             else:
                 value = int.from_bytes(chunk, order)
                 if value & sign:  # from_raw's sign-magnitude case
                     value = -(value & ~sign)
+                    chunk = None
             if not lo <= value <= hi or (allowed is not None and value not in allowed):
                 return Outcome.RANGE
-            decoded.append((name, r, value))
+            decoded.append((name, r, value, chunk))
         if self._goal_limited:  # Dynamixel: a goal is checked against the limits in this write too
-            outcome = self._validate({name: value for name, _r, value in decoded})
+            outcome = self._validate({name: value for name, _r, value, _chunk in decoded})
             if outcome is not Outcome.OK:
                 return outcome
-        for _name, r, value in decoded:
-            self._store(r, value)
-        for name, _r, value in decoded:
+        memory, values = self.memory, self._values
+        for name, r, value, chunk in decoded:
+            if chunk is None:
+                self._store(r, value)
+            else:  # a value that is its own bytes: what _store would write
+                memory[r.address : r.address + len(chunk)] = chunk
+                values[name] = value
+        for name, _r, value, _chunk in decoded:
             if name == "goal_position":
                 self._apply_goal(value, from_host=True)
             else:
@@ -507,29 +517,36 @@ class EmulatedServo:
         todo = self._span_cache.get((address, length))
         if todo is None:
             end = len(self.memory) if length is None else address + length
-            todo = [(r, fn, r.min_value, r.max_value) for r, fn in self._dynamic
+            todo = [(r, r.name, fn, r.min_value, r.max_value, r.address, r.end, r.size) for r, fn in self._dynamic
                     if r.address < end and r.end > address]
             self._span_cache[(address, length)] = todo
-        pinned, values = self._pinned, self._values
-        for r, fn, lo, hi in todo:
+        pinned, values, memory, order = self._pinned, self._values, self.memory, self._order
+        for r, name, fn, lo, hi, start, stop, size in todo:
             value = fn()
             value = value if value < hi else hi
             value = value if value > lo else lo
             # An unchanged value is already in memory (every store goes through _store,
             # which keeps _values in step): most readings repeat between two reads.
-            if values.get(r.name) != value and r.name not in pinned:
-                self._store(r, value)
+            if values.get(name) != value and name not in pinned:
+                if type(value) is int and value >= 0 and size != 4:
+                    # _store's own short case, in place: a feedback read stores most of its values.
+                    memory[start:stop] = value.to_bytes(size, order)
+                    values[name] = value
+                else:
+                    self._store(r, value)
 
     def _build_readings(self) -> None:
         """Register -> reading of the motion model, for the registers this model has."""
         m = self.motion
+        units = m.units
         if self.model.has("current_limit"):
             full_current = self.model.reg("current_limit").default
         else:
             full_current = _FEETECH_STALL_CURRENT
         readings: dict[str, Callable[[], int]] = {
             "present_position": lambda: self._present_from_horn(m.position),
-            "present_velocity": lambda: round(m.velocity_in_units()),
+            # m.velocity_in_units(), written out
+            "present_velocity": lambda: round(m.velocity / units.ticks_per_deg / units.velocity_dps),
             "present_load": lambda: round(m.load * 1000),  # 0.1 % of stall torque
             "present_current": lambda: round(m.load * full_current),
             "present_input_voltage": lambda: round(m.voltage * 10),
