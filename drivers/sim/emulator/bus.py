@@ -28,7 +28,7 @@ from types import TracebackType
 from typing import NamedTuple
 
 from servoflow.drivers.sim.emulator.faults import FaultConfig, FaultCounters, apply_faults
-from servoflow.drivers.sim.emulator.firmware import Firmware, Reply, firmware_for
+from servoflow.drivers.sim.emulator.firmware import Firmware, Reply, firmware_for, servo_index
 from servoflow.drivers.sim.emulator.pty_link import PtyLink
 from servoflow.drivers.sim.emulator.servo import EmulatedServo
 from servoflow.drivers.control_table import Model, get_family, get_model
@@ -113,6 +113,8 @@ class EmulatedBus:
         self._firmware: Firmware = firmware_for(protocol, feetech_sync_read=feetech_sync_read)
         self._lock = threading.RLock()
         self._servos: list[EmulatedServo] = []
+        self._audience_key: tuple[int | None, int, list[int]] | None = None
+        self._audience_cache: tuple[list[EmulatedServo], dict[int, list[EmulatedServo]]] = ([], {})
         for servo_id, model in servos:
             self.add_servo(servo_id, model)
         self._link = PtyLink(link)
@@ -142,6 +144,7 @@ class EmulatedBus:
             servo.registers["baud_rate"] = m.baud_code(self.baudrate)
         with self._lock:
             self._servos.append(servo)
+            self._audience_key = None
         return servo
 
     def servo(self, servo_id: int) -> EmulatedServo:
@@ -338,15 +341,14 @@ class EmulatedBus:
         return True
 
     def _process(self, packet: ParseResult, arrived: float) -> None:
-        host_baud = self._link.requested_baud()
+        # The client's port speed (an ioctl) only where it decides something: who hears the
+        # packet, or how long the replies take on the wire.
+        host_baud = self._link.requested_baud() if self.wire_timing or not self.any_baud else None
         with self._lock:
             now = self._clock()
             for s in self._servos:
                 s.advance(now)
-            if self.any_baud:
-                listening = list(self._servos)
-            else:
-                listening = [s for s in self._servos if (s.baudrate or self.baudrate) == host_baud]
+            listening, index = self._audience(host_baud)
             if isinstance(packet, CorruptPacket):
                 self.traffic.corrupt_instructions += 1
                 request_len = len(packet.raw)
@@ -358,8 +360,22 @@ class EmulatedBus:
                 # Only wire timing needs the request's length (encoding it again costs as
                 # much as a servo's share of the packet).
                 request_len = self._request_size(packet) if self.wire_timing else 0
-            replies = self._firmware.handle(packet, listening)
+            replies = self._firmware.handle(packet, listening, index)
             self._schedule(replies, arrived, request_len, host_baud or self.baudrate)
+
+    def _audience(self, host_baud: int | None) -> tuple[list[EmulatedServo], dict[int, list[EmulatedServo]]]:
+        """The servos that hear a packet sent at ``host_baud``, and their index by ID. Kept
+        until the port speed, the bus's rate or a servo's ID or Baud Rate changes (or a servo
+        is added): working them out reads two registers of every servo."""
+        key = (host_baud, self.baudrate, [s.identity_changes for s in self._servos])
+        if key != self._audience_key:
+            if self.any_baud:
+                listening = list(self._servos)
+            else:
+                listening = [s for s in self._servos if (s.baudrate or self.baudrate) == host_baud]
+            self._audience_cache = (listening, servo_index(listening))
+            self._audience_key = key
+        return self._audience_cache
 
     def _request_size(self, packet: Instruction) -> int:
         return len(self._codec.encode_instruction(packet.id, packet.instruction, packet.params))

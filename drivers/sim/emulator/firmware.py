@@ -50,10 +50,11 @@ class Firmware(ABC):
         self.family = family
         self._index: dict[int, list[EmulatedServo]] = {}
 
-    def handle(self, packet: ParseResult, servos: Sequence[EmulatedServo]) -> list[Reply]:
-        self._index = {}
-        for s in servos:
-            self._index.setdefault(s.id, []).append(s)
+    def handle(self, packet: ParseResult, servos: Sequence[EmulatedServo],
+               index: dict[int, list[EmulatedServo]] | None = None) -> list[Reply]:
+        """The replies to ``packet`` from ``servos``; ``index``: :func:`servo_index` of them,
+        if the caller keeps one (it is not changed here)."""
+        self._index = servo_index(servos) if index is None else index
         if isinstance(packet, CorruptPacket):
             return self.corrupt(packet, servos)
         if not isinstance(packet, Instruction):
@@ -107,6 +108,14 @@ class Firmware(ABC):
     def read_reply(self, servo: EmulatedServo, address: int, length: int) -> list[Reply]:
         result = servo.host_read(address, length)
         return self.reply(servo, result.outcome, result.data, read=True)
+
+
+def servo_index(servos: Sequence[EmulatedServo]) -> dict[int, list[EmulatedServo]]:
+    """ID -> the servos answering to it, in bus order."""
+    index: dict[int, list[EmulatedServo]] = {}
+    for s in servos:
+        index.setdefault(s.id, []).append(s)
+    return index
 
 
 # --- Dynamixel Protocol 2.0 -----------------------------------------------------------

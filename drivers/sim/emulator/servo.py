@@ -98,6 +98,8 @@ _MODE_PHYSICS: dict[str, tuple[str, bool]] = {
     "current": ("pwm", True),
     "step": ("position", False),
 }
+#: the registers that decide which packets a servo hears (EmulatedServo.identity_changes)
+_IDENTITY = frozenset({"id", "baud_rate"})
 #: Goal PWM / Present PWM full duty (X series: 885 = 100 %)
 _FULL_PWM = 885
 
@@ -148,6 +150,8 @@ class EmulatedServo:
         self._backup: bytes | None = None
         self._pinned: dict[str, int] = {}
         self._values: dict[str, int] = {}      # decoded register values, kept in step with memory
+        #: counts the changes of ID and Baud Rate, for a bus that caches who hears what
+        self.identity_changes = 0
         self._touch_cache: dict[tuple[int, int], list[Register]] = {}
         self._plain_cache: dict[tuple[int, int], tuple[_PlainRegister, ...]] = {}
         self._build_readings()
@@ -591,6 +595,8 @@ class EmulatedServo:
         else:
             self.memory[r.address : r.end] = pack_raw(to_raw(r, value), r.size, self._order)
         self._values[r.name] = value
+        if r.name in _IDENTITY:
+            self.identity_changes += 1
 
     def _put_clamped(self, name: str, value: int) -> None:
         if self.model.has(name):
@@ -600,6 +606,7 @@ class EmulatedServo:
     def _memory_replaced(self) -> None:
         """After a bulk change of ``memory`` (reboot, reset, restore): drop decoded values."""
         self._values.clear()
+        self.identity_changes += 1
 
     def _registers_in(self, address: int, length: int) -> list[Register]:
         key = (address, length)
