@@ -291,26 +291,29 @@ class EmulatedBus:
                 if self._outbox:
                     timeout = max(0.0, self._outbox[0][0] - time.monotonic())
                 ready, _, _ = select.select(fds, [], [], timeout)
+                # The host's bytes before the commands: a settle() that woke this thread as
+                # its packet arrived then finds nothing more to read (one read fewer).
+                if master is not None and master in ready:
+                    self._receive()
                 if self._wake_r in ready:
                     self._drain_wake()
-                if master is not None and master in ready and master == self._link.master_fd:
-                    self._receive()
                 self._flush_due()
         except Exception:  # keep the failure visible: a dead emulator looks like a dead bus
             log.exception("emulated bus %s: serving thread crashed", self.name)
             raise
 
     def _drain_wake(self) -> None:
+        # A short read emptied the pipe: no second read to hear EAGAIN. A command is queued
+        # before its wake-up byte is written, so every byte read stands for a command
+        # queued already; this thread alone takes them, so a queue not empty has one.
         try:
-            while os.read(self._wake_r, 512):
+            while len(os.read(self._wake_r, 512)) == 512:
                 pass
         except BlockingIOError:
             pass
-        while True:
-            try:
-                command, done = self._commands.get_nowait()
-            except queue.Empty:
-                return
+        commands = self._commands
+        while not commands.empty():
+            command, done = commands.get_nowait()
             try:
                 command()
             finally:
