@@ -112,6 +112,9 @@ class ServoMotion:
         self.torque: bool = False
         self.profile_velocity: int = 0
         self.profile_acceleration: int = 0
+        # (profile velocity, profile acceleration, what _step_limits works out of them)
+        self._limits: tuple[float | None, float | None, tuple[float, float, float, float, float]] = \
+            (None, None, (0.0, 0.0, 0.0, 0.0, 0.0))
         self.blocked: bool = False
         #: a hard stop (horn ticks) and the side of it the horn is on (+1 above, -1 below)
         self.obstacle: float | None = None
@@ -297,7 +300,7 @@ class ServoMotion:
         """:meth:`_step_position` for a free horn with torque on (no obstacle, not blocked),
         the emulator's every step: :meth:`_integrate_position`'s arithmetic, operation for
         operation, on locals, so the results are the same to the bit. The products of the
-        acceleration limit and a full substep are taken once per step."""
+        acceleration limit and a full substep are kept with the limits (:meth:`_step_limits`)."""
         # Float arithmetic throughout (float - float is the interpreter's fast path).
         at_goal = float(self._goal)
         position, velocity, acceleration = self.position, self.velocity, self.acceleration
@@ -311,10 +314,8 @@ class ServoMotion:
                 velocity = acceleration = 0.0
                 break
             if not limits:  # only for a horn that moves
-                vmax, amax, limits = self.max_velocity, self.max_acceleration, True
-                amax8 = 8.0 * amax
-                full_reach = amax * SUBSTEP_S
-                full_reach2 = amax * amax * SUBSTEP_S * SUBSTEP_S
+                vmax, amax, amax8, full_reach, full_reach2 = self._step_limits()
+                limits = True
             if SUBSTEP_S < remaining:
                 h, reach, reach2 = SUBSTEP_S, full_reach, full_reach2
             else:
@@ -341,6 +342,17 @@ class ServoMotion:
                 position = 0.0 if new_pos <= 0.0 else new_pos if new_pos <= top else top
             remaining -= h
         self.position, self.velocity, self.acceleration = position, velocity, acceleration
+
+    def _step_limits(self) -> tuple[float, float, float, float, float]:
+        """(max_velocity, max_acceleration, 8 amax, amax h, amax^2 h^2 for a full substep h),
+        kept until the profile registers change: most steps of a servo see the same."""
+        pv, pa = self.profile_velocity, self.profile_acceleration
+        cached = self._limits
+        if cached[0] != pv or cached[1] != pa:
+            vmax, amax = self.max_velocity, self.max_acceleration
+            cached = self._limits = (pv, pa, (vmax, amax, 8.0 * amax, amax * SUBSTEP_S,
+                                              amax * amax * SUBSTEP_S * SUBSTEP_S))
+        return cached[2]
 
     def _settled(self) -> bool:
         if not self.torque or self.blocked or (self.pressing and self.velocity == 0.0):

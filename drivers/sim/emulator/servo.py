@@ -139,6 +139,7 @@ class EmulatedServo:
         # Looked up on every packet (the firmware's protection): the model's table is fixed.
         self._has_temperature_limit = model.has("temperature_limit")
         self._has_baud = model.has("baud_rate")
+        self._has_status_return_level = model.has("status_return_level")
         self._has_overload_registers = model.has("overload_torque") and model.has("protection_time")
         self._slot_cache: dict[tuple[int, int], list[tuple[int, int]]] = {}
         self._hardware_error = 0
@@ -165,7 +166,8 @@ class EmulatedServo:
     # --- identity and bus-facing properties ---------------------------------------
     @property
     def id(self) -> int:
-        return self._get("id")
+        value = self._values.get("id")    # asked for every reply: _get only if not decoded yet
+        return self._get("id") if value is None else value
 
     @property
     def baudrate(self) -> int | None:
@@ -178,7 +180,10 @@ class EmulatedServo:
 
     @property
     def status_return_level(self) -> int:
-        return self._get("status_return_level") if self.model.has("status_return_level") else 2
+        if not self._has_status_return_level:
+            return 2
+        value = self._values.get("status_return_level")    # asked for every reply, as the ID
+        return self._get("status_return_level") if value is None else value
 
     @property
     def firmware_version(self) -> int:
@@ -351,7 +356,7 @@ class EmulatedServo:
         if length <= 0 or address < 0 or address + length > len(self.memory):
             return ReadResult(Outcome.ACCESS)
         self.refresh(address, length)
-        slots = self._indirect_slots(address, length)
+        slots = self._indirect_slots(address, length) if self._indirect else ()
         if not slots:
             return ReadResult(Outcome.OK, bytes(self.memory[address : address + length]))
         data = bytearray(self.memory[address : address + length])
@@ -361,7 +366,9 @@ class EmulatedServo:
 
     def host_write(self, address: int, data: bytes) -> Outcome:
         """A Write (or the share of a Sync/Bulk Write) from the host."""
-        plain = self._plain_span(address, len(data))
+        plain = self._plain_cache.get((address, len(data)))
+        if plain is None:
+            plain = self._plain_span(address, len(data))
         if plain:
             return self._plain_write(plain, bytes(data))
         outcome, staged = self._stage_host_write(address, bytes(data))
