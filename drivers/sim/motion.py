@@ -95,6 +95,7 @@ class ServoMotion:
         self.units = motion_units(model)
         self._top_tick = float(model.resolution - 1)    # the highest tick of one turn
         self._top_velocity = model.max_speed_dps * self.units.ticks_per_deg   # ticks/s, no load
+        self._top_acceleration = self._top_velocity / MOTOR_RISE_S   # the motor's own, for the load
         self._rng = random.Random(rng_seed)
         self.min_position = 0.0
         self.max_position = float(model.resolution - 1)
@@ -417,7 +418,8 @@ class ServoMotion:
 
     def _update_sensors(self, dt: float) -> None:
         # Runs after every step of every servo: the clamps are conditionals (the same
-        # results as min/max) and the motor's top speed is taken from __init__.
+        # results as min/max) and the motor's top speed and acceleration are taken from
+        # __init__.
         rng = self._rng
         torque = self.torque
         if not torque:
@@ -426,7 +428,7 @@ class ServoMotion:
             load = self._stall_load()
         else:
             top_v = self._top_velocity
-            top_a = top_v / MOTOR_RISE_S
+            top_a = self._top_acceleration
             velocity = self.velocity
             friction = math.copysign(0.04, velocity) if velocity else 0.0
             load = friction + 0.15 * velocity / top_v + 0.5 * self.acceleration / top_a

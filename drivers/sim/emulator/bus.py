@@ -364,7 +364,8 @@ class EmulatedBus:
                 # much as a servo's share of the packet).
                 request_len = self._request_size(packet) if self.wire_timing else 0
             replies = self._firmware.handle(packet, listening, index)
-            self._schedule(replies, arrived, request_len, host_baud or self.baudrate)
+            if replies:  # a write's none (every tick's goals) leave nothing to schedule
+                self._schedule(replies, arrived, request_len, host_baud or self.baudrate)
 
     def _audience(self, host_baud: int | None) -> tuple[list[EmulatedServo], dict[int, list[EmulatedServo]]]:
         """The servos that hear a packet sent at ``host_baud``, and their index by ID. Kept

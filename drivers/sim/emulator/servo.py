@@ -218,21 +218,14 @@ class EmulatedServo:
         """Run the motion model up to ``now`` (seconds on the bus clock), then the firmware's
         own protection on what it did."""
         dt = now - self._time
-        if dt > 0.0:
-            self.motion.step(dt)
-            self._time = now
-            self._protect(dt)
-
-    # --- the firmware's own protection -------------------------------------------------
-    def _protect(self, dt: float) -> None:
-        """Overheating at the Temperature Limit; overload once the load has stayed at the
-        overload level for the overload time. Each raises its hardware error bit as
-        :meth:`set_hardware_error` does (shutdown mask and all); the bits stay until a
-        reboot or :meth:`clear_hardware_error`, and the physics sets them again if the
-        cause is still there."""
+        if dt <= 0.0:
+            return
         m = self.motion
-        # The common case, on every step of every servo: the registers' decoded values
-        # looked up directly (_get only for one not decoded yet).
+        m.step(dt)
+        self._time = now
+        # The firmware's own protection (:meth:`_trip`), checked here, on every step of every
+        # servo: the registers' decoded values looked up directly (_get only for one not
+        # decoded yet).
         values = self._values
         limit = 0
         if self._has_temperature_limit:
@@ -251,8 +244,17 @@ class EmulatedServo:
             level, after = self.model.overload_load, self.model.overload_after_s
         self._overloaded_for = self._overloaded_for + dt if m.torque and abs(m.load) >= level else 0.0
         overload = self._overloaded_for >= after
-        if not (hot or overload):
-            return
+        if hot or overload:
+            self._trip(hot, overload)
+
+    # --- the firmware's own protection -------------------------------------------------
+    def _trip(self, hot: bool, overload: bool) -> None:
+        """Overheating at the Temperature Limit; overload once the load has stayed at the
+        overload level for the overload time (both checked by :meth:`advance`). Each raises
+        its hardware error bit as :meth:`set_hardware_error` does (shutdown mask and all);
+        the bits stay until a reboot or :meth:`clear_hardware_error`, and the physics sets
+        them again if the cause is still there."""
+        m = self.motion
         words = [word for word, on in (("overheating", hot), ("overload", overload)) if on]
         by_word = {word: bit for bit, word in self.model.hardware_error_bits.items()}
         bits = 0
