@@ -106,8 +106,11 @@ class Firmware(ABC):
         return [Reply(servo, self.status(servo, self.error_byte(servo, outcome), params, reply_id))]
 
     def read_reply(self, servo: EmulatedServo, address: int, length: int) -> list[Reply]:
-        result = servo.host_read(address, length)
-        return self.reply(servo, result.outcome, result.data, read=True)
+        """:meth:`reply` to a read, in place (every servo's share of every feedback read)."""
+        outcome, data = servo.host_read(address, length)
+        if servo.status_return_level < self.srl_read:
+            return []
+        return [Reply(servo, self.status(servo, self.error_byte(servo, outcome), data))]
 
 
 def servo_index(servos: Sequence[EmulatedServo]) -> dict[int, list[EmulatedServo]]:

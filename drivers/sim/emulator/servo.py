@@ -636,7 +636,11 @@ class EmulatedServo:
 
     # --- coordinates: horn <-> what the servo reports ------------------------------
     def _offset(self) -> int:
-        return self._get("homing_offset") if self._has_offset else 0
+        # The decoded value looked up directly: every goal and every position read asks.
+        if not self._has_offset:
+            return 0
+        value = self._values.get("homing_offset")
+        return self._get("homing_offset") if value is None else value
 
     def _present_from_horn(self, horn: float) -> int:
         """Present Position for a horn position: Dynamixel adds the offset, Feetech
@@ -874,10 +878,7 @@ class EmulatedServo:
             if not lo == hi == 0:
                 value = max(lo, min(hi, value))
         rules = self.rules
-        horn = value
-        if self._has_offset:
-            offset = get("homing_offset")
-            horn = value - rules.homing_offset_sign * (self._get("homing_offset") if offset is None else offset)
+        horn = value - rules.homing_offset_sign * self._offset() if self._has_offset else value
         m.goal = round(horn % self.model.resolution if rules.offset_wraps else horn)
         if from_host and rules.torque_on_goal and not m.torque and not self._shutdown:
             # Protocol 1.0 and Feetech STS firmware switch torque on when a goal is written.
