@@ -113,7 +113,8 @@ class EmulatedBus:
         self._firmware: Firmware = firmware_for(protocol, feetech_sync_read=feetech_sync_read)
         self._lock = threading.RLock()
         self._servos: list[EmulatedServo] = []
-        self._audience_key: tuple[int | None, int, list[int]] | None = None
+        self._identity_changes = [0]    # shared by the servos (EmulatedServo.identity_changes)
+        self._audience_key: tuple[int | None, int, int] | None = None
         self._audience_cache: tuple[list[EmulatedServo], dict[int, list[EmulatedServo]]] = ([], {})
         for servo_id, model in servos:
             self.add_servo(servo_id, model)
@@ -142,6 +143,7 @@ class EmulatedBus:
                               rules=self._firmware.rules)
         if m.has("baud_rate"):
             servo.registers["baud_rate"] = m.baud_code(self.baudrate)
+        servo.identity_changes = self._identity_changes
         with self._lock:
             self._servos.append(servo)
             self._audience_key = None
@@ -371,7 +373,7 @@ class EmulatedBus:
         """The servos that hear a packet sent at ``host_baud``, and their index by ID. Kept
         until the port speed, the bus's rate or a servo's ID or Baud Rate changes (or a servo
         is added): working them out reads two registers of every servo."""
-        key = (host_baud, self.baudrate, [s.identity_changes for s in self._servos])
+        key = (host_baud, self.baudrate, self._identity_changes[0])
         if key != self._audience_key:
             if self.any_baud:
                 listening = list(self._servos)

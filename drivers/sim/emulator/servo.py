@@ -151,8 +151,9 @@ class EmulatedServo:
         self._backup: bytes | None = None
         self._pinned: dict[str, int] = {}
         self._values: dict[str, int] = {}      # decoded register values, kept in step with memory
-        #: counts the changes of ID and Baud Rate, for a bus that caches who hears what
-        self.identity_changes = 0
+        #: counts the changes of ID and Baud Rate, for a bus that caches who hears what; a
+        #: bus shares one counter among its servos (a list, so all of them add to it)
+        self.identity_changes: list[int] = [0]
         self._touch_cache: dict[tuple[int, int], list[Register]] = {}
         self._plain_cache: dict[tuple[int, int], tuple[_PlainRegister, ...]] = {}
         self._build_readings()
@@ -605,7 +606,7 @@ class EmulatedServo:
             self.memory[r.address : r.end] = pack_raw(to_raw(r, value), r.size, self._order)
         self._values[r.name] = value
         if r.name in _IDENTITY:
-            self.identity_changes += 1
+            self.identity_changes[0] += 1
 
     def _put_clamped(self, name: str, value: int) -> None:
         if self.model.has(name):
@@ -615,7 +616,7 @@ class EmulatedServo:
     def _memory_replaced(self) -> None:
         """After a bulk change of ``memory`` (reboot, reset, restore): drop decoded values."""
         self._values.clear()
-        self.identity_changes += 1
+        self.identity_changes[0] += 1
 
     def _registers_in(self, address: int, length: int) -> list[Register]:
         key = (address, length)
