@@ -125,7 +125,7 @@ class EmulatedBus:
         self._outbox: list[tuple[float, int, bytes]] = []
         self._seq = 0
         self._line_free_at = 0.0
-        self._commands: queue.SimpleQueue[tuple[Callable[[], None], threading.Event]] = queue.SimpleQueue()
+        self._commands: queue.SimpleQueue[tuple[Callable[[], None], threading.Lock]] = queue.SimpleQueue()
         self._wake_r = self._wake_w = -1
         self._thread: threading.Thread | None = None
         self._stopping = False
@@ -267,10 +267,13 @@ class EmulatedBus:
         if self._thread is None or threading.current_thread() is self._thread:
             command()
             return
-        done = threading.Event()
+        # A held lock the serving thread releases when done: an Event's set() is Python code
+        # (a condition and its waiters) the serving thread would run for every settle().
+        done = threading.Lock()
+        done.acquire()
         self._commands.put((command, done))
         self._wake()
-        if not done.wait(timeout=5.0):
+        if not done.acquire(timeout=5.0):
             raise TimeoutError(f"emulated bus {self.name}: serving thread did not respond")
 
     def _wake(self) -> None:
@@ -319,7 +322,7 @@ class EmulatedBus:
             try:
                 command()
             finally:
-                done.set()
+                done.release()
 
     def _receive(self) -> bool:
         """Handle what the host wrote (one read's worth); False when there was nothing."""
