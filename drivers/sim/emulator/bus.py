@@ -412,6 +412,8 @@ class EmulatedBus:
     def _flush_due(self) -> None:
         """Send the replies that are due. Those due by now go out in one write (a sync read's
         six status packets: one syscall, not six), each still counted and logged on its own."""
+        if not self._outbox:  # after most packets (every goal write)
+            return
         now = time.monotonic()
         fd = self._link.master_fd
         due: list[bytes] = []
