@@ -100,6 +100,10 @@ _MODE_PHYSICS: dict[str, tuple[str, bool]] = {
 }
 #: the registers that decide which packets a servo hears (EmulatedServo.identity_changes)
 _IDENTITY = frozenset({"id", "baud_rate"})
+#: the registers EmulatedServo._derive works its per-step and per-goal rules out of
+_DERIVED = frozenset({"temperature_limit", "overload_torque", "protection_time", "min_position_limit",
+                      "max_position_limit", "homing_offset"})
+_WATCHED = _IDENTITY | _DERIVED
 #: Goal PWM / Present PWM full duty (X series: 885 = 100 %)
 _FULL_PWM = 885
 
@@ -154,6 +158,7 @@ class EmulatedServo:
         #: counts the changes of ID and Baud Rate, for a bus that caches who hears what; a
         #: bus shares one counter among its servos (a list, so all of them add to it)
         self.identity_changes: list[int] = [0]
+        self._derived: tuple[int, float, float, tuple[int, int] | None, int] | None = None
         self._touch_cache: dict[tuple[int, int], list[Register]] = {}
         self._plain_cache: dict[tuple[int, int], tuple[_PlainRegister, ...]] = {}
         self._build_readings()
@@ -225,28 +230,32 @@ class EmulatedServo:
         m.step(dt)
         self._time = now
         # The firmware's own protection (:meth:`_trip`), checked here, on every step of every
-        # servo: the registers' decoded values looked up directly (_get only for one not
-        # decoded yet).
-        values = self._values
-        limit = 0
-        if self._has_temperature_limit:
-            limit = values.get("temperature_limit")
-            if limit is None:
-                limit = self._get("temperature_limit")
+        # servo, against the limits :meth:`_derive` keeps.
+        limit, level, after, _clamp, _offset = self._derived or self._derive()
         hot = bool(limit) and m.temperature >= limit
-        # Overload trips at (fraction of full load, seconds): Feetech's Overload Torque and
-        # Protection Time registers where the model has them, else the model's table.
-        if self._has_overload_registers:
-            torque, hundredths = values.get("overload_torque"), values.get("protection_time")
-            if torque is None or hundredths is None:
-                torque, hundredths = self._get("overload_torque"), self._get("protection_time")
-            level, after = torque / 100.0, hundredths * 0.01
-        else:
-            level, after = self.model.overload_load, self.model.overload_after_s
         self._overloaded_for = self._overloaded_for + dt if m.torque and abs(m.load) >= level else 0.0
         overload = self._overloaded_for >= after
         if hot or overload:
             self._trip(hot, overload)
+
+    def _derive(self) -> tuple[int, float, float, tuple[int, int] | None, int]:
+        """What every step and every goal go by, out of the registers in ``_DERIVED``, kept
+        until one of them is stored (:meth:`_store`) or the memory replaced: the Temperature
+        Limit (0: none); overload's load level (fraction of full load) and time (s), from
+        Feetech's Overload Torque and Protection Time where the model has them, else from
+        the model's table; the angle limits a goal is clamped into (Feetech; None: no
+        clamp); the homing offset."""
+        limit = self._get("temperature_limit") if self._has_temperature_limit else 0
+        if self._has_overload_registers:
+            level, after = self._get("overload_torque") / 100.0, self._get("protection_time") * 0.01
+        else:
+            level, after = self.model.overload_load, self.model.overload_after_s
+        clamp = None
+        if self._goal_clamped:
+            lo, hi = self._get("min_position_limit"), self._get("max_position_limit")
+            clamp = None if lo == hi == 0 else (lo, hi)   # both 0: no limits
+        self._derived = (limit, level, after, clamp, self._offset())
+        return self._derived
 
     # --- the firmware's own protection -------------------------------------------------
     def _trip(self, hot: bool, overload: bool) -> None:
@@ -382,7 +391,9 @@ class EmulatedServo:
     def _plain_span(self, address: int, length: int) -> tuple[_PlainRegister, ...]:
         """The registers of a span every write to which :meth:`_stage_write` and
         :meth:`_commit` treat alike whatever the servo's state: whole writable RAM registers,
-        no indirect data byte, no Lock or torque rule that could refuse them, each with what
+        no indirect data byte, no Lock or torque rule that could refuse them, none that
+        identity or a derived rule depends on (``_WATCHED``: they go through :meth:`_store`),
+        each with what
         :meth:`_plain_write` needs of it. Empty for any other span. Cached per span: the host
         writes the same goal span every tick."""
         found = self._plain_cache.get((address, length))
@@ -393,7 +404,7 @@ class EmulatedServo:
                 end <= len(self.memory) else []
             if touched and not self._indirect_slots(address, length) and all(
                     r.writable and not r.eeprom and address <= r.address and r.end <= end
-                    and self._always_writable(r) for r in touched):
+                    and r.name not in _WATCHED and self._always_writable(r) for r in touched):
                 found = tuple((r.name, r.address - address, r.end - address, r, r.signed or r.size == 4,
                                0 if r.sign_bit is None else 1 << r.sign_bit, *self._bounds[r.name],
                                self._allowed.get(r.name)) for r in touched)
@@ -604,9 +615,12 @@ class EmulatedServo:
             self.memory[r.address : end] = value.to_bytes(r.size, self._order)
         else:
             self.memory[r.address : r.end] = pack_raw(to_raw(r, value), r.size, self._order)
-        self._values[r.name] = value
-        if r.name in _IDENTITY:
-            self.identity_changes[0] += 1
+        name = r.name
+        self._values[name] = value
+        if name in _WATCHED:
+            self._derived = None
+            if name in _IDENTITY:
+                self.identity_changes[0] += 1
 
     def _put_clamped(self, name: str, value: int) -> None:
         if self.model.has(name):
@@ -616,6 +630,7 @@ class EmulatedServo:
     def _memory_replaced(self) -> None:
         """After a bulk change of ``memory`` (reboot, reset, restore): drop decoded values."""
         self._values.clear()
+        self._derived = None
         self.identity_changes[0] += 1
 
     def _registers_in(self, address: int, length: int) -> list[Register]:
@@ -868,18 +883,15 @@ class EmulatedServo:
 
     def _apply_goal(self, value: int, *, from_host: bool) -> None:
         """Goal Position into the motion model: clamped (Feetech), turned into a horn
-        position (:meth:`_horn_from_present` written out: every goal write of every servo
-        comes here)."""
+        position (Feetech's clamp and :meth:`_horn_from_present`, on what :meth:`_derive`
+        keeps: every goal write of every servo comes here)."""
         m = self.motion
-        get = self._values.get
-        if self._goal_clamped:
-            lo, hi = get("min_position_limit"), get("max_position_limit")
-            if lo is None or hi is None:
-                lo, hi = self._get("min_position_limit"), self._get("max_position_limit")
-            if not lo == hi == 0:
-                value = max(lo, min(hi, value))
+        _limit, _level, _after, clamp, offset = self._derived or self._derive()
+        if clamp is not None:
+            lo, hi = clamp
+            value = max(lo, min(hi, value))
         rules = self.rules
-        horn = value - rules.homing_offset_sign * self._offset() if self._has_offset else value
+        horn = value - rules.homing_offset_sign * offset if self._has_offset else value
         m.goal = round(horn % self.model.resolution if rules.offset_wraps else horn)
         if from_host and rules.torque_on_goal and not m.torque and not self._shutdown:
             # Protocol 1.0 and Feetech STS firmware switch torque on when a goal is written.
