@@ -391,11 +391,10 @@ class EmulatedServo:
     def _plain_span(self, address: int, length: int) -> tuple[_PlainRegister, ...]:
         """The registers of a span every write to which :meth:`_stage_write` and
         :meth:`_commit` treat alike whatever the servo's state: whole writable RAM registers,
-        no indirect data byte, no Lock or torque rule that could refuse them, none that
-        identity or a derived rule depends on (``_WATCHED``: they go through :meth:`_store`),
-        each with what
-        :meth:`_plain_write` needs of it. Empty for any other span. Cached per span: the host
-        writes the same goal span every tick."""
+        no indirect data byte, no Lock or torque rule that could refuse them, none that the
+        identity or a derived rule depends on (``_WATCHED``: those go through :meth:`_store`),
+        each with what :meth:`_plain_write` needs of it. Empty for any other span. Cached per
+        span: the host writes the same goal span every tick."""
         found = self._plain_cache.get((address, length))
         if found is None:
             found = ()
