@@ -9,8 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 from servoflow.drivers.families import family as family_entry
 from servoflow.drivers.sim.emulator.servo import EmulatedServo, Outcome, ServoRules
@@ -22,9 +21,8 @@ from servoflow.drivers.wire.wire_packets import CorruptPacket, Instruction, Pars
 BROADCAST_ID = 0xFE
 
 
-@dataclass(frozen=True)
-class Reply:
-    """Bytes one servo puts on the wire.
+class Reply(NamedTuple):
+    """Bytes one servo puts on the wire (a named tuple: one is made for every status packet).
 
     ``follows``: continues the previous reply without its own return delay (the later
     devices' parts of a Fast Sync/Bulk Read reply).
@@ -52,10 +50,11 @@ class Firmware(ABC):
         self.family = family
         self._index: dict[int, list[EmulatedServo]] = {}
 
-    def handle(self, packet: ParseResult, servos: Sequence[EmulatedServo]) -> list[Reply]:
-        self._index = {}
-        for s in servos:
-            self._index.setdefault(s.id, []).append(s)
+    def handle(self, packet: ParseResult, servos: Sequence[EmulatedServo],
+               index: dict[int, list[EmulatedServo]] | None = None) -> list[Reply]:
+        """The replies to ``packet`` from ``servos``; ``index``: :func:`servo_index` of them,
+        if the caller keeps one (it is not changed here)."""
+        self._index = servo_index(servos) if index is None else index
         if isinstance(packet, CorruptPacket):
             return self.corrupt(packet, servos)
         if not isinstance(packet, Instruction):
@@ -107,8 +106,19 @@ class Firmware(ABC):
         return [Reply(servo, self.status(servo, self.error_byte(servo, outcome), params, reply_id))]
 
     def read_reply(self, servo: EmulatedServo, address: int, length: int) -> list[Reply]:
-        result = servo.host_read(address, length)
-        return self.reply(servo, result.outcome, result.data, read=True)
+        """:meth:`reply` to a read, in place (every servo's share of every feedback read)."""
+        outcome, data = servo.host_read(address, length)
+        if servo.status_return_level < self.srl_read:
+            return []
+        return [Reply(servo, self.status(servo, self.error_byte(servo, outcome), data))]
+
+
+def servo_index(servos: Sequence[EmulatedServo]) -> dict[int, list[EmulatedServo]]:
+    """ID -> the servos answering to it, in bus order."""
+    index: dict[int, list[EmulatedServo]] = {}
+    for s in servos:
+        index.setdefault(s.id, []).append(s)
+    return index
 
 
 # --- Dynamixel Protocol 2.0 -----------------------------------------------------------

@@ -28,6 +28,7 @@ import logging
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from servoflow.drivers.families import family as family_entry
 from servoflow.drivers.sim.motion import ServoMotion
@@ -97,12 +98,26 @@ _MODE_PHYSICS: dict[str, tuple[str, bool]] = {
     "current": ("pwm", True),
     "step": ("position", False),
 }
+#: the registers that decide which packets a servo hears (EmulatedServo.identity_changes)
+_IDENTITY = frozenset({"id", "baud_rate"})
+#: the registers EmulatedServo._derive works its per-step and per-goal rules out of
+_DERIVED = frozenset({"temperature_limit", "overload_torque", "protection_time", "min_position_limit",
+                      "max_position_limit", "homing_offset"})
+_WATCHED = _IDENTITY | _DERIVED
 #: Goal PWM / Present PWM full duty (X series: 885 = 100 %)
 _FULL_PWM = 885
 
 
-@dataclass(frozen=True)
-class ReadResult:
+#: a register of a plain span (EmulatedServo._plain_span): name, its bytes' place in the
+#: write (start, stop), the register, whether its value needs from_raw (signed, four bytes),
+#: its sign-magnitude sign bit's mask (0: none), its range (lo, hi) and the values it takes
+#: (None: any in range)
+_PlainRegister = tuple[str, int, int, Register, bool, int, int, int, "frozenset[int] | None"]
+
+
+class ReadResult(NamedTuple):
+    """What a read gets (a named tuple: one is made for every servo's share of every read)."""
+
     outcome: Outcome
     data: bytes = b""
 
@@ -128,6 +143,7 @@ class EmulatedServo:
         # Looked up on every packet (the firmware's protection): the model's table is fixed.
         self._has_temperature_limit = model.has("temperature_limit")
         self._has_baud = model.has("baud_rate")
+        self._has_status_return_level = model.has("status_return_level")
         self._has_overload_registers = model.has("overload_torque") and model.has("protection_time")
         self._slot_cache: dict[tuple[int, int], list[tuple[int, int]]] = {}
         self._hardware_error = 0
@@ -139,8 +155,12 @@ class EmulatedServo:
         self._backup: bytes | None = None
         self._pinned: dict[str, int] = {}
         self._values: dict[str, int] = {}      # decoded register values, kept in step with memory
+        #: counts the changes of ID and Baud Rate, for a bus that caches who hears what; a
+        #: bus shares one counter among its servos (a list, so all of them add to it)
+        self.identity_changes: list[int] = [0]
+        self._derived: tuple[int, float, float, tuple[int, int] | None, int] | None = None
         self._touch_cache: dict[tuple[int, int], list[Register]] = {}
-        self._plain_cache: dict[tuple[int, int], tuple[Register, ...]] = {}
+        self._plain_cache: dict[tuple[int, int], tuple[_PlainRegister, ...]] = {}
         self._build_readings()
         self._build_rules()
         self._time = clock_start
@@ -152,7 +172,8 @@ class EmulatedServo:
     # --- identity and bus-facing properties ---------------------------------------
     @property
     def id(self) -> int:
-        return self._get("id")
+        value = self._values.get("id")    # asked for every reply: _get only if not decoded yet
+        return self._get("id") if value is None else value
 
     @property
     def baudrate(self) -> int | None:
@@ -165,7 +186,10 @@ class EmulatedServo:
 
     @property
     def status_return_level(self) -> int:
-        return self._get("status_return_level") if self.model.has("status_return_level") else 2
+        if not self._has_status_return_level:
+            return 2
+        value = self._values.get("status_return_level")    # asked for every reply, as the ID
+        return self._get("status_return_level") if value is None else value
 
     @property
     def firmware_version(self) -> int:
@@ -200,26 +224,47 @@ class EmulatedServo:
         """Run the motion model up to ``now`` (seconds on the bus clock), then the firmware's
         own protection on what it did."""
         dt = now - self._time
-        if dt > 0.0:
-            self.motion.step(dt)
-            self._time = now
-            self._protect(dt)
-
-    # --- the firmware's own protection -------------------------------------------------
-    def _protect(self, dt: float) -> None:
-        """Overheating at the Temperature Limit; overload once the load has stayed at the
-        overload level for the overload time. Each raises its hardware error bit as
-        :meth:`set_hardware_error` does (shutdown mask and all); the bits stay until a
-        reboot or :meth:`clear_hardware_error`, and the physics sets them again if the
-        cause is still there."""
+        if dt <= 0.0:
+            return
         m = self.motion
-        limit = self._get("temperature_limit") if self._has_temperature_limit else 0
+        m.step(dt)
+        self._time = now
+        # The firmware's own protection (:meth:`_trip`), checked here, on every step of every
+        # servo, against the limits :meth:`_derive` keeps.
+        limit, level, after, _clamp, _offset = self._derived or self._derive()
         hot = bool(limit) and m.temperature >= limit
-        level, after = self._overload_rule()
         self._overloaded_for = self._overloaded_for + dt if m.torque and abs(m.load) >= level else 0.0
         overload = self._overloaded_for >= after
-        if not (hot or overload):
-            return      # the common case, on every packet for every servo
+        if hot or overload:
+            self._trip(hot, overload)
+
+    def _derive(self) -> tuple[int, float, float, tuple[int, int] | None, int]:
+        """What every step and every goal go by, out of the registers in ``_DERIVED``, kept
+        until one of them is stored (:meth:`_store`) or the memory replaced: the Temperature
+        Limit (0: none); overload's load level (fraction of full load) and time (s), from
+        Feetech's Overload Torque and Protection Time where the model has them, else from
+        the model's table; the angle limits a goal is clamped into (Feetech; None: no
+        clamp); the homing offset."""
+        limit = self._get("temperature_limit") if self._has_temperature_limit else 0
+        if self._has_overload_registers:
+            level, after = self._get("overload_torque") / 100.0, self._get("protection_time") * 0.01
+        else:
+            level, after = self.model.overload_load, self.model.overload_after_s
+        clamp = None
+        if self._goal_clamped:
+            lo, hi = self._get("min_position_limit"), self._get("max_position_limit")
+            clamp = None if lo == hi == 0 else (lo, hi)   # both 0: no limits
+        self._derived = (limit, level, after, clamp, self._offset())
+        return self._derived
+
+    # --- the firmware's own protection -------------------------------------------------
+    def _trip(self, hot: bool, overload: bool) -> None:
+        """Overheating at the Temperature Limit; overload once the load has stayed at the
+        overload level for the overload time (both checked by :meth:`advance`). Each raises
+        its hardware error bit as :meth:`set_hardware_error` does (shutdown mask and all);
+        the bits stay until a reboot or :meth:`clear_hardware_error`, and the physics sets
+        them again if the cause is still there."""
+        m = self.motion
         words = [word for word, on in (("overheating", hot), ("overload", overload)) if on]
         by_word = {word: bit for bit, word in self.model.hardware_error_bits.items()}
         bits = 0
@@ -233,13 +278,6 @@ class EmulatedServo:
             if self.model.has("hardware_error_status"):
                 self._put("hardware_error_status", self._hardware_error)
             self._check_shutdown()
-
-    def _overload_rule(self) -> tuple[float, float]:
-        """(fraction of full load, seconds) that trip overload: Feetech's Overload Torque and
-        Protection Time registers where the model has them, else the model's table."""
-        if self._has_overload_registers:
-            return self._get("overload_torque") / 100.0, self._get("protection_time") * 0.01
-        return self.model.overload_load, self.model.overload_after_s
 
     def set_obstacle(self, degrees: float | None) -> None:
         """A hard stop where Present Position reads ``degrees`` from the model's centre tick
@@ -330,7 +368,7 @@ class EmulatedServo:
         if length <= 0 or address < 0 or address + length > len(self.memory):
             return ReadResult(Outcome.ACCESS)
         self.refresh(address, length)
-        slots = self._indirect_slots(address, length)
+        slots = self._indirect_slots(address, length) if self._indirect else ()
         if not slots:
             return ReadResult(Outcome.OK, bytes(self.memory[address : address + length]))
         data = bytearray(self.memory[address : address + length])
@@ -340,19 +378,23 @@ class EmulatedServo:
 
     def host_write(self, address: int, data: bytes) -> Outcome:
         """A Write (or the share of a Sync/Bulk Write) from the host."""
-        plain = self._plain_span(address, len(data))
+        plain = self._plain_cache.get((address, len(data)))
+        if plain is None:
+            plain = self._plain_span(address, len(data))
         if plain:
-            return self._plain_write(plain, address, bytes(data))
+            return self._plain_write(plain, bytes(data))
         outcome, staged = self._stage_host_write(address, bytes(data))
         if outcome is Outcome.OK and staged:
             self._commit(staged)
         return outcome
 
-    def _plain_span(self, address: int, length: int) -> tuple[Register, ...]:
+    def _plain_span(self, address: int, length: int) -> tuple[_PlainRegister, ...]:
         """The registers of a span every write to which :meth:`_stage_write` and
         :meth:`_commit` treat alike whatever the servo's state: whole writable RAM registers,
-        no indirect data byte, no Lock or torque rule that could refuse them. Empty for any
-        other span. Cached per span: the host writes the same goal span every tick."""
+        no indirect data byte, no Lock or torque rule that could refuse them, none that the
+        identity or a derived rule depends on (``_WATCHED``: those go through :meth:`_store`),
+        each with what :meth:`_plain_write` needs of it. Empty for any other span. Cached per
+        span: the host writes the same goal span every tick."""
         found = self._plain_cache.get((address, length))
         if found is None:
             found = ()
@@ -361,8 +403,10 @@ class EmulatedServo:
                 end <= len(self.memory) else []
             if touched and not self._indirect_slots(address, length) and all(
                     r.writable and not r.eeprom and address <= r.address and r.end <= end
-                    and self._always_writable(r) for r in touched):
-                found = tuple(touched)
+                    and r.name not in _WATCHED and self._always_writable(r) for r in touched):
+                found = tuple((r.name, r.address - address, r.end - address, r, r.signed or r.size == 4,
+                               0 if r.sign_bit is None else 1 << r.sign_bit, *self._bounds[r.name],
+                               self._allowed.get(r.name)) for r in touched)
             self._plain_cache[(address, length)] = found
         return found
 
@@ -372,19 +416,43 @@ class EmulatedServo:
             return r.name not in self._torque_off_only
         return self.rules.lock_defers_saving or self.rules.lock_spares is None
 
-    def _plain_write(self, registers: tuple[Register, ...], address: int, data: bytes) -> Outcome:
+    def _plain_write(self, registers: tuple[_PlainRegister, ...], data: bytes) -> Outcome:
         """A write of a span :meth:`_plain_span` vouches for: the values, the firmware's
-        checks and the commit, as the general path does them."""
+        checks (:meth:`_validate`'s, in its order) and the commit, as the general path does
+        them. The goal sync write of every tick comes this way, once per servo."""
         order = self._order
-        values = {r.name: from_raw(r, unpack_raw(data[r.address - address : r.end - address], order))
-                  for r in registers}
-        outcome = self._validate(values)
-        if outcome is Outcome.OK:
-            for r in registers:
-                self._store(r, values[r.name])
-            for name, value in values.items():
+        # (name, register, value, the bytes that store it or None: ask _store)
+        decoded: list[tuple[str, Register, int, bytes | None]] = []
+        for name, start, stop, r, converted, sign, lo, hi, allowed in registers:
+            chunk: bytes | None = data[start:stop]
+            if converted:
+                value = from_raw(r, unpack_raw(chunk, order))
+                chunk = None
+            else:
+                value = int.from_bytes(chunk, order)
+                if value & sign:  # from_raw's sign-magnitude case
+                    value = -(value & ~sign)
+                    chunk = None
+            if not lo <= value <= hi or (allowed is not None and value not in allowed):
+                return Outcome.RANGE
+            decoded.append((name, r, value, chunk))
+        if self._goal_limited:  # Dynamixel: a goal is checked against the limits in this write too
+            outcome = self._validate({name: value for name, _r, value, _chunk in decoded})
+            if outcome is not Outcome.OK:
+                return outcome
+        memory, values = self.memory, self._values
+        for name, r, value, chunk in decoded:
+            if chunk is None:
+                self._store(r, value)
+            else:  # a value that is its own bytes: what _store would write
+                memory[r.address : r.address + len(chunk)] = chunk
+                values[name] = value
+        for name, _r, value, _chunk in decoded:
+            if name == "goal_position":
+                self._apply_goal(value, from_host=True)
+            else:
                 self._apply(name, value, from_host=True)
-        return outcome
+        return Outcome.OK
 
     def reg_write(self, address: int, data: bytes) -> Outcome:
         """Reg Write: checked now, applied by the next Action."""
@@ -473,29 +541,36 @@ class EmulatedServo:
         todo = self._span_cache.get((address, length))
         if todo is None:
             end = len(self.memory) if length is None else address + length
-            todo = [(r, fn, r.min_value, r.max_value) for r, fn in self._dynamic
+            todo = [(r, r.name, fn, r.min_value, r.max_value, r.address, r.end, r.size) for r, fn in self._dynamic
                     if r.address < end and r.end > address]
             self._span_cache[(address, length)] = todo
-        pinned, values = self._pinned, self._values
-        for r, fn, lo, hi in todo:
+        pinned, values, memory, order = self._pinned, self._values, self.memory, self._order
+        for r, name, fn, lo, hi, start, stop, size in todo:
             value = fn()
             value = value if value < hi else hi
             value = value if value > lo else lo
             # An unchanged value is already in memory (every store goes through _store,
             # which keeps _values in step): most readings repeat between two reads.
-            if values.get(r.name) != value and r.name not in pinned:
-                self._store(r, value)
+            if values.get(name) != value and name not in pinned:
+                if type(value) is int and value >= 0 and size != 4:
+                    # _store's own short case, in place: a feedback read stores most of its values.
+                    memory[start:stop] = value.to_bytes(size, order)
+                    values[name] = value
+                else:
+                    self._store(r, value)
 
     def _build_readings(self) -> None:
         """Register -> reading of the motion model, for the registers this model has."""
         m = self.motion
+        units = m.units
         if self.model.has("current_limit"):
             full_current = self.model.reg("current_limit").default
         else:
             full_current = _FEETECH_STALL_CURRENT
         readings: dict[str, Callable[[], int]] = {
             "present_position": lambda: self._present_from_horn(m.position),
-            "present_velocity": lambda: round(m.velocity_in_units()),
+            # m.velocity_in_units(), written out
+            "present_velocity": lambda: round(m.velocity / units.ticks_per_deg / units.velocity_dps),
             "present_load": lambda: round(m.load * 1000),  # 0.1 % of stall torque
             "present_current": lambda: round(m.load * full_current),
             "present_input_voltage": lambda: round(m.voltage * 10),
@@ -531,13 +606,20 @@ class EmulatedServo:
         self._store(self._reg(name), value)
 
     def _store(self, r: Register, value: int) -> None:
-        if type(value) is int and 0 <= value <= r.max_value and r.size != 4:
-            # What to_raw and pack_raw give for it, without their checks: every present
-            # value is stored on every read, every goal on every write.
-            self.memory[r.address : r.end] = value.to_bytes(r.size, self._order)
+        # The register's end and largest value, looked up rather than computed (properties):
+        # every present value changed is stored on every read, every goal on every write.
+        end, top = self._extents[r.name]
+        if type(value) is int and 0 <= value <= top and r.size != 4:
+            # What to_raw and pack_raw give for it, without their checks.
+            self.memory[r.address : end] = value.to_bytes(r.size, self._order)
         else:
             self.memory[r.address : r.end] = pack_raw(to_raw(r, value), r.size, self._order)
-        self._values[r.name] = value
+        name = r.name
+        self._values[name] = value
+        if name in _WATCHED:
+            self._derived = None
+            if name in _IDENTITY:
+                self.identity_changes[0] += 1
 
     def _put_clamped(self, name: str, value: int) -> None:
         if self.model.has(name):
@@ -547,6 +629,8 @@ class EmulatedServo:
     def _memory_replaced(self) -> None:
         """After a bulk change of ``memory`` (reboot, reset, restore): drop decoded values."""
         self._values.clear()
+        self._derived = None
+        self.identity_changes[0] += 1
 
     def _registers_in(self, address: int, length: int) -> list[Register]:
         key = (address, length)
@@ -567,7 +651,11 @@ class EmulatedServo:
 
     # --- coordinates: horn <-> what the servo reports ------------------------------
     def _offset(self) -> int:
-        return self._get("homing_offset") if self._has_offset else 0
+        # The decoded value looked up directly: every goal and every position read asks.
+        if not self._has_offset:
+            return 0
+        value = self._values.get("homing_offset")
+        return self._get("homing_offset") if value is None else value
 
     def _present_from_horn(self, horn: float) -> int:
         """Present Position for a horn position: Dynamixel adds the offset, Feetech
@@ -721,6 +809,7 @@ class EmulatedServo:
         """Per-register value rules, computed once per servo."""
         rules = self.rules
         self._bounds = {name: (r.min_value, r.max_value) for name, r in self.model.registers.items()}
+        self._extents = {name: (r.end, r.max_value) for name, r in self.model.registers.items()}
         allowed: dict[str, frozenset[int]] = {
             "id": frozenset(range(self.family.max_id + 1)),
             "baud_rate": frozenset(self.model.baud_codes),
@@ -731,6 +820,7 @@ class EmulatedServo:
             allowed["operating_mode"] = frozenset(self.model.operating_modes.values())
         self._allowed = {name: values for name, values in allowed.items() if self.model.has(name)}
         self._goal_limited = rules.goal_limited and self.model.has("min_position_limit")
+        self._goal_clamped = rules.goal_clamped and self.model.has("min_position_limit")
         self._torque_off_only = frozenset(n for n in self.model.registers if n.startswith("indirect_address_"))
 
     def _commit(self, values: Mapping[str, int]) -> None:
@@ -766,10 +856,7 @@ class EmulatedServo:
             else:
                 self._set_torque(bool(value))
         elif name == "goal_position":
-            m.goal = round(self._horn_from_present(self._clamped_goal(value)))
-            if from_host and self.rules.torque_on_goal and not m.torque and not self._shutdown:
-                # Protocol 1.0 and Feetech STS firmware switch torque on when a goal is written.
-                self._set_torque(True)
+            self._apply_goal(value, from_host=from_host)
         elif name == "operating_mode":
             self._set_mode(value)
         elif name == "goal_velocity":
@@ -792,6 +879,22 @@ class EmulatedServo:
             m.position = m._bound_horn(self._horn_from_present(value))
         elif name in ("shutdown", "unloading_condition"):
             self._check_shutdown()
+
+    def _apply_goal(self, value: int, *, from_host: bool) -> None:
+        """Goal Position into the motion model: clamped (Feetech), turned into a horn
+        position (Feetech's clamp and :meth:`_horn_from_present`, on what :meth:`_derive`
+        keeps: every goal write of every servo comes here)."""
+        m = self.motion
+        _limit, _level, _after, clamp, offset = self._derived or self._derive()
+        if clamp is not None:
+            lo, hi = clamp
+            value = max(lo, min(hi, value))
+        rules = self.rules
+        horn = value - rules.homing_offset_sign * offset if self._has_offset else value
+        m.goal = round(horn % self.model.resolution if rules.offset_wraps else horn)
+        if from_host and rules.torque_on_goal and not m.torque and not self._shutdown:
+            # Protocol 1.0 and Feetech STS firmware switch torque on when a goal is written.
+            self._set_torque(True)
 
     def _mode_name(self, value: int) -> str:
         for name, code in self.model.operating_modes.items():
@@ -831,15 +934,6 @@ class EmulatedServo:
                 allowed = min(allowed, self._get("max_torque"))
             cap *= min(1.0, allowed / full)
         self.motion.torque_cap = cap
-
-    def _clamped_goal(self, value: int) -> int:
-        """Feetech clamps a goal into its angle limits (both 0: no limits)."""
-        if not (self.rules.goal_clamped and self.model.has("min_position_limit")):
-            return value
-        lo, hi = self._get("min_position_limit"), self._get("max_position_limit")
-        if lo == hi == 0:
-            return value
-        return max(lo, min(hi, value))
 
     def _set_torque(self, on: bool) -> None:
         if on and self._shutdown:
