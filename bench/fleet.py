@@ -61,11 +61,12 @@ from loop import (EMULATOR_PRIORITY, RecordingInbox, daemon_cpu_seconds, end_to_
 import numpy as np
 
 from servoflow.config.schema import BusConfig, DaemonConfig, JointConfig, RobotConfig, ZenohConfig
-from servoflow.daemon.base.clock import RealClock
+from servoflow.daemon.base.clock import RealClock, realtime_inherited
 from servoflow.daemon.cli.demo_cmd import EmulatorProcess
 from servoflow.daemon.service.runtime import Daemon
 
 SEND_HZ = 100.0
+CONTROLLER_PRIORITY = 15   # below the emulators (EMULATOR_PRIORITY), above the daemons' loops
 WARMUP_S = 1.0
 SETTLE_S = 0.5       # after the last target, before the robots stop
 # Zenoh's Rust runtime names its worker threads after their pools (app-0, rx-0, tx-0, ...).
@@ -338,7 +339,6 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
             while not ready.wait(0.1):
                 if not proc.is_alive() or time.monotonic() > deadline:
                     raise RuntimeError(f"{proc.name} did not start (its error is above)")
-        controller.open()
         marks: dict[str, float] = {}
 
         def on_measure() -> None:
@@ -350,7 +350,12 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
             phase.value = END
             marks["cpu_end"] = time.process_time()
 
-        sent = controller.stream(seconds, on_measure, on_end)
+        # The controller stands in for another machine, as the emulators stand in for servos:
+        # real-time where permitted (its session's threads too), so no put is late for want
+        # of a CPU the robots hold.
+        with realtime_inherited(CONTROLLER_PRIORITY if realtime[0] else None):
+            controller.open()
+            sent = controller.stream(seconds, on_measure, on_end)
         time.sleep(SETTLE_S)
         phase.value = STOP
         results = [p.recv() if p.poll(60.0) else None for p in pipes]

@@ -496,6 +496,44 @@ def test_buses_do_not_wait_for_each_other() -> None:
     assert loop.scheduler is not None and loop.scheduler.overruns <= 5
 
 
+def test_worker_threads_are_woken_at_the_end_of_the_tick_before_later_wakes() -> None:
+    """A worker thread would only wait for the interpreter lock the loop thread holds: its
+    goals are posted without a wake-up, which comes once the tick's work is done; a thread
+    asking to be woken after the tick (the state's) comes after the workers."""
+    cfg = RobotConfig(daemon=DaemonConfig(rate_hz=200.0),
+                      buses=(BusConfig(name="a", protocol="dynamixel2", port="m1", baudrate=1_000_000),),
+                      joints=(joint("a0", 1),))
+    buses = {"a": MockBus({1: MODEL}, "dynamixel2")}
+    inbox = TargetInbox(TargetSchema.from_config(cfg))
+    loop = ControlLoop(cfg, buses, inbox, clock=RealClock(realtime_priority=None), threaded=True,
+                       gc_policy=GcPolicy(enabled=False))
+    loop.start()
+    events: list[str] = []
+    mailbox = loop.workers["a"].mailbox
+    post, wake = mailbox.post, mailbox.wake
+
+    def posting(*args: object) -> None:
+        post(*args)     # type: ignore[arg-type]
+        events.append("post" if mailbox.seq != mailbox._taken else "post, taken at once")
+
+    def waking() -> None:
+        events.append("worker woken")
+        wake()
+
+    mailbox.post, mailbox.wake = posting, waking    # type: ignore[method-assign]
+    loop.tick_observers.append(lambda now: (events.append("observer"),
+                                            loop.wake_after_tick(lambda: events.append("state woken"))))
+    written = len(buses["a"].sync_writes())
+    try:
+        assert mailbox.defer_wake
+        for _ in range(3):
+            loop.tick()
+    finally:
+        loop.stop()
+    assert events[:8] == ["post", "observer", "worker woken", "state woken"] * 2
+    assert len(buses["a"].sync_writes()) > written   # the woken worker wrote
+
+
 def test_gc_policy_takes_over_and_gives_back() -> None:
     assert gc.isenabled()
     policy = GcPolicy(gen0_interval=0.1, gen1_interval=1.0, full_interval=10.0)

@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from servoflow.daemon.base.clock import Jitter, RealClock, SimClock
+from servoflow.daemon.base.clock import Jitter, RealClock, SimClock, intake_priority, realtime_inherited
 from servoflow.daemon.base.latency import LatencyStats
 from servoflow.daemon.loop.scheduler import Scheduler
 
@@ -209,6 +209,59 @@ def test_work_below_the_workers_runs_two_priorities_lower_then_returns() -> None
     else:                                   # not permitted here: the block just runs
         assert (seen["inside"], seen["after"]) == (0, 0)
     assert seen["normal"] == os.SCHED_OTHER
+
+
+def test_the_intake_runs_two_priorities_below_the_loop() -> None:
+    assert intake_priority(RealClock(realtime_priority=10)) == 8
+    assert intake_priority(RealClock(realtime_priority=2)) == 1       # never below 1
+    assert intake_priority(RealClock(realtime_priority=None)) is None
+    assert intake_priority(SimClock()) is None                       # no priority at all
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no per-thread scheduling policy here")
+def test_threads_started_in_a_realtime_inherited_block_keep_its_priority() -> None:
+    """Where permitted a thread started inside the block runs SCHED_FIFO at its priority, and
+    so do the threads it starts later (as a library's runtime does); the caller has its own
+    policy back afterwards, a real-time one included. Not permitted, nothing changes."""
+    reset = getattr(os, "SCHED_RESET_ON_FORK", 0)
+    seen: dict[str, object] = {}
+
+    def policy() -> tuple[int, int]:
+        return os.sched_getscheduler(0) & ~reset, os.sched_getparam(0).sched_priority
+
+    def library_thread() -> None:
+        seen["started"] = policy()
+        later = threading.Thread(target=lambda: seen.__setitem__("its own", policy()))
+        later.start()
+        later.join()
+
+    def caller() -> None:
+        clock = RealClock(realtime_priority=10)
+        clock.prepare_thread()                  # the loop thread, real-time where permitted
+        seen["before"] = policy()
+        with realtime_inherited(8) as took:
+            seen["took"] = took
+            t = threading.Thread(target=library_thread)
+            t.start()
+        t.join()
+        seen["after"] = policy()
+        later = threading.Thread(target=lambda: seen.__setitem__("after's", policy()))
+        later.start()
+        later.join()
+        with realtime_inherited(None) as took:  # no priority: a plain block
+            seen["none"] = took
+        clock.release_threads()
+
+    t = threading.Thread(target=caller)
+    t.start()
+    t.join()
+    assert seen["none"] is False
+    assert seen["after"] == seen["before"]
+    assert seen["after's"] == (os.SCHED_OTHER, 0)      # reset-on-fork is back with the policy
+    if seen["took"]:
+        assert seen["started"] == seen["its own"] == (os.SCHED_FIFO, 8)
+    else:                                              # not permitted here
+        assert seen["started"] == seen["its own"] == (os.SCHED_OTHER, 0)
 
 
 def test_windowed_latency_reports_the_last_complete_window() -> None:

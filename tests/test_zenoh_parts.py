@@ -256,3 +256,21 @@ def test_a_sample_names_its_session_when_it_says() -> None:
     assert sample_source(anonymous)[0] == ANONYMOUS
     key, words = sample_source(FakeSample(FakePayload(b""), source_info=Info(Entity("ab12"))))
     assert key == ("zid", "ab12") and words == "Zenoh session ab12"
+
+
+def test_targets_are_handled_on_the_thread_that_received_them() -> None:
+    """Not on a Python thread zenoh-python would wake for each sample (its default)."""
+    zenoh = pytest.importorskip("zenoh")
+    from servoflow.daemon.service.zenoh_link import direct_callback
+
+    def on_sample(sample: Any) -> None:
+        pass
+
+    handler = direct_callback(zenoh, on_sample)
+    assert isinstance(handler, zenoh.handlers.Callback)
+    assert handler.indirect is False and handler.callback is on_sample
+
+    class OlderZenoh:       # no handlers module (or no ``indirect``): the bare function
+        pass
+
+    assert direct_callback(OlderZenoh(), on_sample) is on_sample

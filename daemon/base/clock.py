@@ -94,6 +94,36 @@ def set_thread_normal(native_id: int) -> None:
         pass
 
 
+def intake_priority(clock: object) -> int | None:
+    """The real-time priority of the threads that bring targets in (the input server, Zenoh's
+    session): two below the loop's, under the bus workers' (None: the loop has none)."""
+    own = getattr(clock, "realtime_priority", None)
+    return None if own is None else max(1, own - 2)
+
+
+@contextmanager
+def realtime_inherited(priority: int | None) -> Iterator[bool]:
+    """Run the block with the calling thread under SCHED_FIFO ``priority`` in a form threads
+    inherit: every thread started inside it, a library's own included (Zenoh's Rust runtime
+    starts its workers when the session opens, and they start theirs), gets the same policy.
+    The calling thread's own policy is back afterwards. Yields whether it took effect (not
+    without the privilege; a no-op for ``priority`` None)."""
+    if priority is None or not hasattr(os, "sched_getscheduler"):
+        yield False
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError) as exc:   # EPERM without the privilege
+        log.debug("threads started now stay normal (SCHED_FIFO %d refused: %s)", priority, exc)
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, policy, param)
+
+
 def set_thread_timer_slack(ns: int) -> bool:
     """Set the calling thread's timer slack (Linux only); returns whether it took effect."""
     if not sys.platform.startswith("linux"):

@@ -58,9 +58,11 @@ class ZenohTargets:
         self._subscriber: Any = None
         self.handler_errors = 0
 
-    def declare(self, session: Subscribing) -> None:
+    def declare(self, session: Subscribing, handler: Callable[[Any], None] | None = None) -> None:
+        """Subscribe to the key; ``handler`` wraps :meth:`on_sample` (a Zenoh handler object
+        saying which thread runs it), or the bare method is passed."""
         if self._subscriber is None:
-            self._subscriber = session.declare_subscriber(self.key, self.on_sample)
+            self._subscriber = session.declare_subscriber(self.key, handler or self.on_sample)
 
     def undeclare(self) -> None:
         """No sample reaches the inbox after this returns (beyond one being handled)."""

@@ -37,6 +37,7 @@ from servoflow.config.schema import LOOP_INPUTS_HZ, DaemonConfig, RobotConfig, d
 
 from ..workers.bus_plan import bus_plans
 from ..workers.process import BusSpec, ProcessBusWorker
+from ..workers.thread import GoalMailbox
 from ..base.clock import Clock, RealClock
 from ..motion.follower import SecondOrderFollower
 from ..workers.forkserver import ForkServer
@@ -133,6 +134,8 @@ class ControlLoop:
         # The leader buses' readings, as targets into the inbox (.leaders).
         self.leaders = LeaderInput(config, inbox, period=self.period, clock=self.clock.monotonic)
         self._process_workers: tuple[ProcessBusWorker, ...] = ()
+        self._deferred_wakes: tuple[GoalMailbox, ...] = ()    # of the thread workers (start)
+        self._late_wakes: list[Callable[[], None]] = []        # wake_after_tick, this tick's
         self.scheduler: Scheduler | None = None
         self.protection: Protection | None = None   # set at start when a joint asks for it
         self._pending: deque[tuple[Callable[[], Any], concurrent.futures.Future[Any]]] = deque()
@@ -211,6 +214,14 @@ class ControlLoop:
         except WorkerStartError as exc:
             raise StartupError(str(exc)) from exc
         self._process_workers = tuple(w for w in self.workers.values() if isinstance(w, ProcessBusWorker))
+        # A worker thread needs the interpreter's lock, which the loop thread holds until it
+        # sleeps: woken at the post, it would only wait for the lock (two more context
+        # switches a tick, and a cold start on another CPU). Woken at the end of the tick,
+        # it starts as the loop thread lets go, with the goals as early on the wire as before.
+        self._deferred_wakes = tuple(w.mailbox for w in self.workers.values()
+                                     if self.threaded and not isinstance(w, ProcessBusWorker))
+        for mailbox in self._deferred_wakes:
+            mailbox.defer_wake = True
         self.leaders.launch(setup)           # their processes up before the schedule starts
         self.protection = Protection.of(self)
         prepare = getattr(self.clock, "prepare_thread", None)
@@ -408,6 +419,21 @@ class ControlLoop:
         self._limit(y, T, x, xd, now)
         self._post(now)
         self._account(now, sched)
+        self._wake_threads()
+
+    def wake_after_tick(self, wake: Callable[[], None]) -> None:
+        """Have ``wake`` (a thread of this process waiting for work the tick made) called at
+        the end of the tick, after the bus workers' wake-up: woken earlier, the thread would
+        only wait for the interpreter's lock, and could take it before the goal write."""
+        self._late_wakes.append(wake)
+
+    def _wake_threads(self) -> None:
+        for mailbox in self._deferred_wakes:
+            mailbox.wake()
+        if self._late_wakes:
+            wakes, self._late_wakes = self._late_wakes, []
+            for wake in wakes:
+                wake()
 
     def _run_commands(self) -> None:
         if self._pending:

@@ -331,7 +331,11 @@ class StateFeed:
                 merged = old.due + tuple(s for s in snap.due if s not in old.due)
                 snap = dataclasses.replace(snap, due=merged)
             self._slot = snap
-        self._event.set()
+        wake_later = getattr(self._loop, "wake_after_tick", None)
+        if wake_later is not None:
+            wake_later(self._event.set)     # after the bus workers' (ControlLoop.wake_after_tick)
+        else:
+            self._event.set()
 
     def _snapshot(self, now: float, due: tuple[Subscription, ...]) -> Snapshot | None:
         loop = self._loop

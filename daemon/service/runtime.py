@@ -26,7 +26,7 @@ from servoflow.config.schema import RobotConfig
 from servoflow.drivers.protocols.portlock import PortClaim
 
 from ..workers.process import BusSpec, worker_fork_server
-from ..base.clock import Clock, RealClock
+from ..base.clock import Clock, RealClock, intake_priority, realtime_inherited
 from ..base.control_path import Place, Who, listen_place, prepare_folder
 from .control_socket import ControlError, ControlServer, Handler
 from ..inputs.manager import InputManager
@@ -124,7 +124,12 @@ class Daemon:
                                        state=self.state_feed, options=self._input_options)
             self.inputs.open()
             self.outputs.start(self.state_feed)
-            self.zenoh = self._open_zenoh()
+            # Threads that bring targets in run two real-time priorities below the loop where
+            # it has one (docs/design/threads-and-processes.md): a target then never waits
+            # for a CPU behind normal processes on its way to the loop.
+            intake = intake_priority(self.clock)
+            with realtime_inherited(intake):
+                self.zenoh = self._open_zenoh()
             self.buses = self._open_buses()
             self.loop = ControlLoop(self.config, self.buses, self.inbox, clock=self.clock,
                                     bus_specs=self._bus_specs(), forkserver=self.forkserver)
@@ -132,11 +137,12 @@ class Daemon:
             self.state_feed.attach(self.loop)
             self.tuning.attach(self.loop)
             in_loop = inputs_in_loop(self.config.daemon)
-            self.inputs.start(thread=not in_loop)
+            with realtime_inherited(intake):
+                self.inputs.start(thread=not in_loop)
+                if self.zenoh is not None:
+                    self.zenoh.start()
             if in_loop:
                 self.loop.input_pass = self.inputs.serve_pass
-            if self.zenoh is not None:
-                self.zenoh.start()
         except BaseException:
             self.state = "failed"
             self.shutdown()

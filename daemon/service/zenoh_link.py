@@ -91,6 +91,16 @@ def open_session(z: ZenohConfig) -> Any:
                               f"{_first_line(exc)}") from None
 
 
+def direct_callback(zenoh: Any, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+    """``fn`` as a Zenoh callback run on the receiving thread itself. ``indirect`` is marked
+    unstable in zenoh-python 1.x (pinned below 2 in pyproject.toml); without it, ``fn`` runs
+    as before, on a thread of its own."""
+    try:
+        return zenoh.handlers.Callback(fn, indirect=False)
+    except (AttributeError, TypeError):
+        return fn
+
+
 def _first_line(exc: BaseException) -> str:
     # Zenoh's messages end in the Rust source location; the first part says what happened.
     return str(exc).split(" at /", 1)[0].strip()
@@ -162,7 +172,11 @@ class ZenohLink:
         self.targets = ZenohTargets(z.key("target"), self._schema, self._inbox, self._clock,
                                     max_bytes=z.max_message_bytes, max_rate_hz=z.max_rate_hz,
                                     put_kind=zenoh.SampleKind.PUT)
-        self.targets.declare(session)
+        # On the thread that received the sample, not a Python thread it wakes for each one
+        # (zenoh-python's default): the handler only decodes, checks and makes the inbox's
+        # non-blocking put, and one thread hand-over per target less is CPU a fleet of
+        # robots on one host needs (bench/README.md, "Fleet over Zenoh").
+        self.targets.declare(session, direct_callback(zenoh, self.targets.on_sample))
         self.queries = QueryServer(encoding=zenoh.Encoding.APPLICATION_JSON)
         answers = {"status": status_answer(self._control_path),
                    "meta": json_answer(lambda: robot_meta(self._config(), self.keys))}

@@ -119,6 +119,8 @@ class GoalMailbox:
         self._taken = 0
         self.superseded = 0
         self.closed = False
+        #: the poster wakes the worker itself, later (:meth:`wake`), instead of every post
+        self.defer_wake = False
 
     def post(self, goals: np.ndarray, active: np.ndarray, stamp: float, posted_at: float,
              quiet_until: float = math.nan) -> None:
@@ -137,7 +139,8 @@ class GoalMailbox:
             self._posted_at = posted_at
             self._quiet = quiet_until
             self.seq += 1
-        self._event.set()
+        if not self.defer_wake:
+            self._event.set()
 
     def take(self, goals: np.ndarray, active: np.ndarray, timeout: float | None) -> tuple[float, float] | None:
         """Wait up to ``timeout`` for a snapshot newer than the last one taken.
@@ -155,7 +158,8 @@ class GoalMailbox:
             return self._stamp, self._posted_at
 
     def wake(self) -> None:
-        """Wake the worker without new goals (a job is waiting)."""
+        """Wake the worker: for goals posted with :attr:`defer_wake`, or without new goals
+        (a job is waiting)."""
         self._event.set()
 
     def close(self) -> None:
