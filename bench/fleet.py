@@ -42,6 +42,7 @@ run is printed with the figures.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing
@@ -51,7 +52,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,16 +130,27 @@ def emulator_pid() -> int | None:
     return None
 
 
+def shared_emulator_config(configs: list[RobotConfig]) -> RobotConfig:
+    """One config with every robot's bus and servos (names prefixed by the robot's), for one
+    emulator process serving them all."""
+    buses = tuple(replace(b, name=f"{c.zenoh.robot}-{b.name}") for c in configs if c.zenoh
+                  for b in c.buses)
+    joints = tuple(replace(j, name=f"{c.zenoh.robot}-{j.name}", bus=f"{c.zenoh.robot}-{j.bus}")
+                   for c in configs if c.zenoh for j in c.joints)
+    return replace(configs[0], buses=buses, joints=joints, zenoh=None)
+
+
 def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime: tuple[bool, bool],
-              events: dict[str, Any], out: Any) -> None:
+              events: dict[str, Any], out: Any, workdir: str | None = None) -> None:
     """One robot (child process): its emulator, its daemon, until ``events["phase"]`` is
     STOP. MEASURE/END bound the CPU and lateness window; hands back what it measured.
-    ``realtime``: (the emulator, the daemon's loop) under SCHED_FIFO."""
+    ``realtime``: (the emulator, the daemon's loop) under SCHED_FIFO. ``workdir``: where
+    the shared emulator serves this robot's bus (then the robot starts none of its own)."""
     with tempfile.TemporaryDirectory(prefix=f"servoflow-fleet-{name}-") as tmp:
-        config = robot_config(name, rate, state_hz, Path(tmp), zenoh_port)
-        with EmulatorProcess(config):
+        config = robot_config(name, rate, state_hz, Path(workdir or tmp), zenoh_port)
+        with EmulatorProcess(config) if workdir is None else contextlib.nullcontext():
             emu = emulator_pid()
-            if realtime[0]:
+            if realtime[0] and emu is not None:
                 raise_emulator(EMULATOR_PRIORITY)
             # A reply may be 20 ms late rather than the driver's 2 ms allowance: eight emulators
             # on a loaded 2-core host are not servos with a CPU each, and a missed reply at the
@@ -316,8 +328,9 @@ def robot_row(name: str, sent: list[float], result: dict[str, Any], ages: list[f
         float(np.percentile(measured, 99)) * 1e3 if measured else None, result["threads"])
 
 
-def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
-              realtime: tuple[bool, bool]) -> tuple[list[RobotRow], dict[str, float]]:
+def run_fleet(n: int, rate: float, state_hz: float, seconds: float, realtime: tuple[bool, bool],
+              shared: bool = False) -> tuple[list[RobotRow], dict[str, float]]:
+    """``shared``: one emulator process serves every robot's bus (each still its own pty)."""
     ctx = multiprocessing.get_context("spawn")
     names = [f"robot{i + 1}" for i in range(n)]
     ports = [free_tcp_port() for _ in names]
@@ -326,12 +339,35 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
     procs, pipes = [], []
     load_before = os.getloadavg()[0]
     controller = Controller(names, ports)
+    with contextlib.ExitStack() as stack:
+        workdirs: list[str | None] = [None] * n
+        emu = None
+        if shared:
+            root = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="servoflow-fleet-")))
+            for k, name in enumerate(names):
+                (root / name).mkdir()
+                workdirs[k] = str(root / name)
+            configs = [robot_config(nm, rate, state_hz, root / nm, p) for nm, p in zip(names, ports)]
+            stack.enter_context(EmulatorProcess(shared_emulator_config(configs)))
+            emu = emulator_pid()
+            if realtime[0]:
+                raise_emulator(EMULATOR_PRIORITY)
+        rows, extra = _run_fleet(ctx, names, ports, phase, events, procs, pipes, load_before, controller,
+                                 rate, state_hz, seconds, realtime, workdirs, emu)
+    return rows, extra
+
+
+def _run_fleet(ctx: Any, names: list[str], ports: list[int], phase: Any, events: dict[str, Any],
+               procs: list[Any], pipes: list[Any], load_before: float, controller: Controller,
+               rate: float, state_hz: float, seconds: float, realtime: tuple[bool, bool],
+               workdirs: list[str | None], emu: int | None) -> tuple[list[RobotRow], dict[str, float]]:
     try:
-        for name, port in zip(names, ports):
+        for name, port, workdir in zip(names, ports, workdirs):
             mine, theirs = ctx.Pipe(duplex=False)
             ready = ctx.Event()
             proc = ctx.Process(target=run_robot, name=f"servoflow-fleet-{name}",
-                               args=(name, rate, state_hz, port, realtime, dict(events, ready=ready), theirs))
+                               args=(name, rate, state_hz, port, realtime, dict(events, ready=ready), theirs,
+                                     workdir))
             proc.start()
             procs.append(proc)
             pipes.append(mine)
@@ -343,12 +379,14 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
 
         def on_measure() -> None:
             marks["from"], marks["cpu"] = time.monotonic(), time.process_time()
+            marks["emu"] = process_cpu_seconds(emu) if emu else math.nan
             phase.value = MEASURE
 
         def on_end() -> None:
             marks["to"] = time.monotonic()
             phase.value = END
             marks["cpu_end"] = time.process_time()
+            marks["emu_end"] = process_cpu_seconds(emu) if emu else math.nan
 
         # The controller stands in for another machine, as the emulators stand in for servos:
         # real-time where permitted (its session's threads too), so no put is late for want
@@ -367,11 +405,14 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
             if proc.is_alive():
                 proc.terminate()
     rows = []
+    wall = marks["to"] - marks["from"]
     for name, result in zip(names, results):
         if result is None:
             raise RuntimeError(f"{name} sent no results")
-        rows.append(robot_row(name, sent[name], result, controller.states[name], marks["from"], marks["to"]))
-    wall = marks["to"] - marks["from"]
+        row = robot_row(name, sent[name], result, controller.states[name], marks["from"], marks["to"])
+        if emu:     # the shared emulator's CPU, an equal share per robot
+            row.emu_pct = 100.0 * (marks["emu_end"] - marks["emu"]) / wall / len(names)
+        rows.append(row)
     return rows, {"controller_cpu_pct": 100.0 * (marks["cpu_end"] - marks["cpu"]) / wall,
                   "load_before": load_before, "load_after": os.getloadavg()[0]}
 
@@ -476,6 +517,8 @@ def main() -> None:
     p.add_argument("--state-hz", type=float, default=50.0, help="each daemon's state publication rate")
     p.add_argument("--realtime", action="store_true", help="the daemons' loops under SCHED_FIFO too")
     p.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO at all, not even the emulators")
+    p.add_argument("--shared-emulator", action="store_true",
+                   help="one emulator process for every robot's bus (each still on a pty of its own)")
     p.add_argument("--emulator-cost", action="store_true",
                    help="only the emulator's CPU per packet of one robot's traffic (see emulator_cost)")
     args = p.parse_args()
@@ -490,7 +533,7 @@ def main() -> None:
           f"SCHED_FIFO: emulators {'yes' if realtime[0] else 'no'}, daemons {'yes' if realtime[1] else 'no'}",
           flush=True)
     for n in (int(x) for x in args.robots.split(",")):
-        rows, extra = run_fleet(n, args.rate, args.state_hz, args.seconds, realtime)
+        rows, extra = run_fleet(n, args.rate, args.state_hz, args.seconds, realtime, args.shared_emulator)
         print("\n".join(["", *report(n, args.rate, rows, extra)]), flush=True)
 
 

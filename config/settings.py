@@ -231,8 +231,8 @@ SETTINGS: tuple[Setting, ...] = (
             "start, so the motion you see is the follower's alone; `true`: leave them as "
             "configured in the servo", False),
     Setting("daemon", "realtime_priority", "integer",
-            "SCHED_FIFO priority of the control-loop thread (bus workers one lower, the threads "
-            "targets arrive on, Zenoh's included, two lower) where the "
+            "SCHED_FIFO priority of the control-loop thread (bus workers one lower, the daemon's "
+            "other threads, Zenoh's included, two lower) where the "
             "process is permitted it (root, or `LimitRTPRIO=`/`CAP_SYS_NICE` in the unit); `0` "
             "keeps normal scheduling. Opt-in, because a misbehaving real-time thread can starve "
             "a small robot computer", 0, at_least=0, at_most=99),

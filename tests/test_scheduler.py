@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from servoflow.daemon.base.clock import Jitter, RealClock, SimClock, intake_priority, realtime_inherited
+from servoflow.daemon.base.clock import Jitter, RealClock, SimClock, service_priority, realtime_inherited
 from servoflow.daemon.base.latency import LatencyStats
 from servoflow.daemon.loop.scheduler import Scheduler
 
@@ -211,11 +211,11 @@ def test_work_below_the_workers_runs_two_priorities_lower_then_returns() -> None
     assert seen["normal"] == os.SCHED_OTHER
 
 
-def test_the_intake_runs_two_priorities_below_the_loop() -> None:
-    assert intake_priority(RealClock(realtime_priority=10)) == 8
-    assert intake_priority(RealClock(realtime_priority=2)) == 1       # never below 1
-    assert intake_priority(RealClock(realtime_priority=None)) is None
-    assert intake_priority(SimClock()) is None                       # no priority at all
+def test_the_other_threads_run_two_priorities_below_the_loop() -> None:
+    assert service_priority(RealClock(realtime_priority=10)) == 8
+    assert service_priority(RealClock(realtime_priority=2)) == 1       # never below 1
+    assert service_priority(RealClock(realtime_priority=None)) is None
+    assert service_priority(SimClock()) is None                       # no priority at all
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no per-thread scheduling policy here")

@@ -94,9 +94,10 @@ def set_thread_normal(native_id: int) -> None:
         pass
 
 
-def intake_priority(clock: object) -> int | None:
-    """The real-time priority of the threads that bring targets in (the input server, Zenoh's
-    session): two below the loop's, under the bus workers' (None: the loop has none)."""
+def service_priority(clock: object) -> int | None:
+    """The real-time priority of the daemon's other threads (inputs, Zenoh's session, the
+    state, the control socket): two below the loop's, under the bus workers' (None: the loop
+    has none)."""
     own = getattr(clock, "realtime_priority", None)
     return None if own is None else max(1, own - 2)
 

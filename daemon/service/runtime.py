@@ -26,7 +26,7 @@ from servoflow.config.schema import RobotConfig
 from servoflow.drivers.protocols.portlock import PortClaim
 
 from ..workers.process import BusSpec, worker_fork_server
-from ..base.clock import Clock, RealClock, intake_priority, realtime_inherited
+from ..base.clock import Clock, RealClock, realtime_inherited, service_priority
 from ..base.control_path import Place, Who, listen_place, prepare_folder
 from .control_socket import ControlError, ControlServer, Handler
 from ..inputs.manager import InputManager
@@ -115,29 +115,30 @@ class Daemon:
         # code would be that late. A tenth of a period keeps the hand-over within budget.
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval, 0.1 / self.config.daemon.rate_hz))
+        # The daemon's other Python threads run two real-time priorities below the loop where
+        # it has one (docs/design/threads-and-processes.md): one of them kept off the CPU by
+        # real-time threads while it holds the interpreter lock would keep the loop waiting,
+        # and a target would wait behind normal processes on its way in.
+        threads = service_priority(self.clock)
         try:
             if self._uses_processes():
                 self._start_forkserver()
             prepare_folder(self.control_place, os.geteuid())
-            self.control.start()
-            self.inputs = InputManager(self.config.inputs, self.schema, self.inbox, self.clock,
-                                       state=self.state_feed, options=self._input_options)
-            self.inputs.open()
-            self.outputs.start(self.state_feed)
-            # Threads that bring targets in run two real-time priorities below the loop where
-            # it has one (docs/design/threads-and-processes.md): a target then never waits
-            # for a CPU behind normal processes on its way to the loop.
-            intake = intake_priority(self.clock)
-            with realtime_inherited(intake):
+            with realtime_inherited(threads):
+                self.control.start()
+                self.inputs = InputManager(self.config.inputs, self.schema, self.inbox, self.clock,
+                                           state=self.state_feed, options=self._input_options)
+                self.inputs.open()
+                self.outputs.start(self.state_feed)
                 self.zenoh = self._open_zenoh()
             self.buses = self._open_buses()
             self.loop = ControlLoop(self.config, self.buses, self.inbox, clock=self.clock,
                                     bus_specs=self._bus_specs(), forkserver=self.forkserver)
             self.loop.start()
-            self.state_feed.attach(self.loop)
-            self.tuning.attach(self.loop)
             in_loop = inputs_in_loop(self.config.daemon)
-            with realtime_inherited(intake):
+            with realtime_inherited(threads):
+                self.state_feed.attach(self.loop)
+                self.tuning.attach(self.loop)
                 self.inputs.start(thread=not in_loop)
                 if self.zenoh is not None:
                     self.zenoh.start()
