@@ -210,6 +210,7 @@ class CountingFeed:
     its subscriber, as the feed hands a new state to a subscriber due for it)."""
 
     def __init__(self) -> None:
+        self.threaded = False       # encodes on the loop's thread: the publisher's own puts
         self.seq = 0
         self.sinks: list[Any] = []
         self.rates: list[float] = []

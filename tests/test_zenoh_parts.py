@@ -27,7 +27,8 @@ PUT, DELETE = "put", "delete"
 class FakeFeed:
     """The state feed as the publisher sees it: a subscription, and states handed to it."""
 
-    def __init__(self) -> None:
+    def __init__(self, threaded: bool = False) -> None:
+        self.threaded = threaded        # False: the loop thread encodes (and must not put)
         self.subs: list[tuple[Any, float, str]] = []
         self.gone: list[Any] = []
 
@@ -94,6 +95,23 @@ def test_subscribes_at_its_rate_and_publishes_from_its_own_thread() -> None:
         pub.stop()
     assert feed.gone == [1]                     # unsubscribed on stop
     assert not pub._runner.alive
+
+
+def test_a_feed_with_a_thread_of_its_own_publishes_from_it() -> None:
+    """No publisher thread to wake per state: the feed's encoding thread does the put."""
+    feed = FakeFeed(threaded=True)
+    threads: list[str] = []
+    pub = StatePublisher(lambda: feed, lambda _payload: threads.append(threading.current_thread().name), 20.0)
+    pub.start()
+    try:
+        sink = feed.subs[0][0]
+        sink(FakeEncoded(7))                    # as the feed's encoding thread does
+        sink(FakeEncoded(8))
+        assert threads == [threading.current_thread().name] * 2 and pub.published == 2
+        assert pub.superseded == 0 and not pub._runner.alive
+    finally:
+        pub.stop()
+    assert feed.gone == [1]
 
 
 # -- the query queue --------------------------------------------------------------------------

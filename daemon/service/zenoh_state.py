@@ -5,8 +5,11 @@ state for it on its grid (the feed's rate rules: no burst after a stall, one sta
 with every other subscriber due at that tick) and hands it over on the thread that encodes
 states, the feed's or the loop's. Handing over only keeps the newest state and wakes the
 publisher's thread, which sleeps until then and does the Zenoh put. So no thread polls, and
-nothing of Zenoh runs on the thread that encodes. A state that arrives before the previous
-one went out replaces it (``superseded``): a subscriber wants the newest state, not a queue.
+nothing of Zenoh runs on the loop thread when it is the one that encodes. A state that
+arrives before the previous one went out replaces it (``superseded``): a subscriber wants the
+newest state, not a queue. Where the feed encodes on a thread of its own (``threaded``), that
+thread does the put itself and the publisher needs none: one thread hand-over per state less
+(a fleet of robots on one host counts them).
 """
 from __future__ import annotations
 
@@ -24,6 +27,8 @@ log = logging.getLogger(__name__)
 
 class StateFeedLike(Protocol):
     """What the publisher needs of the daemon's state feed (daemon/loop/state.py)."""
+
+    threaded: bool      # encodes on a thread of its own, not the loop's
 
     def subscribe(self, sink: Callable[[Any], None], rate_hz: float, name: str = "") -> Any: ...
 
@@ -80,10 +85,19 @@ class StatePublisher:
         self.published += 1
         return True
 
+    def offer_and_publish(self, state: Any) -> None:
+        """The sink on the feed's own encoding thread: the put right there."""
+        self.offer(state)
+        self.publish_pending()
+
     def start(self) -> None:
-        """Subscribe to the feed (none yet: nothing to publish) and start the thread."""
+        """Subscribe to the feed (none yet: nothing to publish) and start the thread, unless
+        the feed's own thread publishes."""
         feed = self._feed()
         if feed is not None and self._subscribed is None:
+            if feed.threaded:
+                self._subscribed = (feed, feed.subscribe(self.offer_and_publish, self.hz, "zenoh"))
+                return
             self._subscribed = (feed, feed.subscribe(self.offer, self.hz, "zenoh"))
         self._runner.start()
 
