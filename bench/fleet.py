@@ -65,6 +65,7 @@ from servoflow.config.schema import BusConfig, DaemonConfig, JointConfig, RobotC
 from servoflow.daemon.base.clock import RealClock, realtime_inherited
 from servoflow.daemon.cli.demo_cmd import EmulatorProcess
 from servoflow.daemon.service.runtime import Daemon
+from servoflow.daemon.service.zenoh_link import direct_callback
 
 SEND_HZ = 100.0
 CONTROLLER_PRIORITY = 15   # below the emulators (EMULATOR_PRIORITY), above the daemons' loops
@@ -213,6 +214,7 @@ class Controller:
     session: Any = None
     publishers: dict[str, Any] = field(default_factory=dict)
     states: dict[str, list[float]] = field(default_factory=dict)   # ages, s
+    _received: list[tuple[float, str, bytes]] = field(default_factory=list)
 
     def open(self) -> None:
         import zenoh
@@ -227,7 +229,8 @@ class Controller:
         self.states = {n: [] for n in self.names}
         for n in self.names:
             self.publishers[n] = self.session.declare_publisher(f"servoflow/{n}/target", express=True)
-        self.session.declare_subscriber("servoflow/*/state", self._on_state)
+        # On the thread that received it (as the daemon's target key: daemon/service/zenoh_link.py)
+        self.session.declare_subscriber("servoflow/*/state", direct_callback(zenoh, self._on_state))
         deadline = time.monotonic() + 30.0
         while not all(p.matching_status.matching for p in self.publishers.values()):
             if time.monotonic() > deadline:
@@ -235,12 +238,18 @@ class Controller:
             time.sleep(0.01)
 
     def _on_state(self, sample: Any) -> None:
-        now = time.time()
-        robot = str(sample.key_expr).split("/")[1]
-        stamp = json.loads(sample.payload.to_bytes())["time"]
-        ages = self.states.get(robot)
-        if ages is not None and stamp is not None:
-            ages.append(now - stamp)
+        # Kept as it came and decoded after the run (take_states): the controller stands in
+        # for another machine, and what it spends here is taken from the robots' CPUs.
+        self._received.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    def take_states(self) -> None:
+        """The states received, decoded into each robot's state ages (now - its ``time``)."""
+        for now, key, payload in self._received:
+            stamp = json.loads(payload)["time"]
+            ages = self.states.get(key.split("/")[1])
+            if ages is not None and stamp is not None:
+                ages.append(now - stamp)
+        self._received.clear()
 
     def stream(self, seconds: float, on_measure: Callable[[], None],
                on_end: Callable[[], None]) -> dict[str, list[float]]:
@@ -404,6 +413,7 @@ def _run_fleet(ctx: Any, names: list[str], ports: list[int], phase: Any, events:
             proc.join(30.0)
             if proc.is_alive():
                 proc.terminate()
+    controller.take_states()
     rows = []
     wall = marks["to"] - marks["from"]
     for name, result in zip(names, results):
