@@ -31,12 +31,18 @@ The robots start one after the other (each waits for the one before to tick), as
 that boot on their own do. The emulators' threads run under SCHED_FIFO where permitted (root
 or CAP_SYS_NICE), as bench/loop.py's does: they stand in for servos, which answer from their
 own CPU; on a loaded 2-core host an emulator preempted past the driver's reply timeout would
-otherwise fail the daemon's start. The daemons keep normal scheduling unless ``--realtime``
-(then their loop threads get SCHED_FIFO as ``daemon.realtime_priority`` gives them);
-``--no-realtime`` keeps the emulators normal too. The load average before and after each
-run is printed with the figures.
+otherwise fail the daemon's start. The controller runs under SCHED_FIFO too (below the
+emulators, above the daemons; its Zenoh session's threads included), as the other machine
+it stands in for would put its targets from a CPU of its own; it keeps the states as they
+come and decodes them after the run. The daemons keep normal scheduling unless
+``--realtime`` (then they run as ``daemon.realtime_priority = 10`` makes them: the loop
+thread at 10, the bus workers at 9, every other thread at 8); ``--no-realtime`` keeps the
+emulators and the controller normal too. ``--shared-emulator``: one emulator process serves
+every robot's bus (each still on a pty of its own) instead of one process per robot. The
+load average before and after each run is printed with the figures.
 
     .venv/bin/python bench/fleet.py [--robots 1,4,8] [--seconds 5] [--rate 200] [--realtime]
+                                    [--shared-emulator]
     .venv/bin/python bench/fleet.py --emulator-cost     # the emulator's CPU per packet alone
 """
 from __future__ import annotations
