@@ -265,8 +265,13 @@ def test_leader_unplugged_holds_and_replugged_does_not_jump(pair: Pair) -> None:
 
 
 def test_the_leader_bus_is_only_ever_read_and_torqued_off(pair: Pair) -> None:
+    """Everything sent to the leader bus since the daemon started, the tests before this
+    one's included (an unplug, a replug, a killed worker), is a read or a torque off."""
     hand = pair.hand
     torque = hand.servos[0].model.registers["torque_enable"]
+    # Alone (or first), the module's history is only the start: enough reads to judge.
+    wait_for(lambda: hand.traffic.by_instruction[0x82] + hand.traffic.by_instruction[0x02] > 100,
+             10.0, lambda: "the leader bus is not being read")
     parser = PacketParser(hand.protocol, "instruction")
     kinds: dict[str, int] = {}
     for record in list(hand.traffic.log):
@@ -281,7 +286,8 @@ def test_the_leader_bus_is_only_ever_read_and_torqued_off(pair: Pair) -> None:
             address, data = wire_dxl1.parse_write(packet.params)
             assert (address, data) == (torque.address, b"\x00"), (address, data)
             kinds["torque off"] = kinds.get("torque off", 0) + 1
-    assert kinds["read"] > 100 and kinds["torque off"] >= 2    # at start (and after a replug)
+    # at start (and again after a replug, which the unplug test checks on its own)
+    assert kinds["read"] > 100 and kinds["torque off"] >= 1
     assert all(s.registers["torque_enable"] == 0 for s in hand.servos)
 
 
