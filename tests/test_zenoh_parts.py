@@ -253,7 +253,8 @@ def test_samples_go_through_the_intake_once_declared_and_not_after() -> None:
 
 
 def test_all_sources_together_are_bounded() -> None:
-    zt, _ = targets(max_total_rate_hz=100.0)
+    # real time stands still: 30 puts taking over 10 ms on a busy host would earn a token
+    zt, _ = targets(max_total_rate_hz=100.0, real_time=lambda: 5.0)
     zt.declare(FakeSession())
     for _ in range(30):     # the total burst is 10
         put(zt, b'{"targets": {"shoulder": 5}}')

@@ -40,7 +40,7 @@ class ZenohTargets:
     def __init__(self, key: str, schema: TargetSchema, inbox: TargetInbox, clock: TimeFn, *,
                  max_bytes: int, max_rate_hz: float, put_kind: object,
                  max_total_rate_hz: float = DEFAULT_MAX_TOTAL_RATE_HZ,
-                 logger: logging.Logger = log) -> None:
+                 logger: logging.Logger = log, real_time: TimeFn = time.monotonic) -> None:
         self.key = key
         self.name = f"zenoh {key}"
         self.max_bytes = max_bytes
@@ -53,8 +53,9 @@ class ZenohTargets:
         self._lock = threading.Lock()
         # Real time, not the injected clock: this bounds the interpreter time a flood of
         # samples (from sources that each stay within their own budget) can take.
+        self._real_time = real_time
         self._total = TokenBucket(max_total_rate_hz, max(10.0, max_total_rate_hz / 100.0),
-                                  time.monotonic())
+                                  real_time())
         self._subscriber: Any = None
         self.handler_errors = 0
 
@@ -87,7 +88,7 @@ class ZenohTargets:
     def _take(self, sample: Any) -> None:
         intake = self.intake
         source_key, source = sample_source(sample)
-        if not self._total.take(time.monotonic()):
+        if not self._total.take(self._real_time()):
             self.counters.rate_limited += 1
             intake.reject(InputError("message", "rate limited (all Zenoh sources together "
                                      f"above {self._total.rate:g} messages/s)", ErrorCode.RATE),
