@@ -31,17 +31,24 @@ The robots start one after the other (each waits for the one before to tick), as
 that boot on their own do. The emulators' threads run under SCHED_FIFO where permitted (root
 or CAP_SYS_NICE), as bench/loop.py's does: they stand in for servos, which answer from their
 own CPU; on a loaded 2-core host an emulator preempted past the driver's reply timeout would
-otherwise fail the daemon's start. The daemons keep normal scheduling unless ``--realtime``
-(then their loop threads get SCHED_FIFO as ``daemon.realtime_priority`` gives them);
-``--no-realtime`` keeps the emulators normal too. The load average before and after each
-run is printed with the figures.
+otherwise fail the daemon's start. The controller runs under SCHED_FIFO too (below the
+emulators, above the daemons; its Zenoh session's threads included), as the other machine
+it stands in for would put its targets from a CPU of its own; it keeps the states as they
+come and decodes them after the run. The daemons keep normal scheduling unless
+``--realtime`` (then they run as ``daemon.realtime_priority = 10`` makes them: the loop
+thread at 10, the bus workers at 9, every other thread at 8); ``--no-realtime`` keeps the
+emulators and the controller normal too. ``--shared-emulator``: one emulator process serves
+every robot's bus (each still on a pty of its own) instead of one process per robot. The
+load average before and after each run is printed with the figures.
 
     .venv/bin/python bench/fleet.py [--robots 1,4,8] [--seconds 5] [--rate 200] [--realtime]
+                                    [--shared-emulator]
     .venv/bin/python bench/fleet.py --emulator-cost     # the emulator's CPU per packet alone
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing
@@ -51,7 +58,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,11 +68,13 @@ from loop import (EMULATOR_PRIORITY, RecordingInbox, daemon_cpu_seconds, end_to_
 import numpy as np
 
 from servoflow.config.schema import BusConfig, DaemonConfig, JointConfig, RobotConfig, ZenohConfig
-from servoflow.daemon.base.clock import RealClock
+from servoflow.daemon.base.clock import RealClock, realtime_inherited
 from servoflow.daemon.cli.demo_cmd import EmulatorProcess
 from servoflow.daemon.service.runtime import Daemon
+from servoflow.daemon.service.zenoh_link import direct_callback
 
 SEND_HZ = 100.0
+CONTROLLER_PRIORITY = 15   # below the emulators (EMULATOR_PRIORITY), above the daemons' loops
 WARMUP_S = 1.0
 SETTLE_S = 0.5       # after the last target, before the robots stop
 # Zenoh's Rust runtime names its worker threads after their pools (app-0, rx-0, tx-0, ...).
@@ -128,16 +137,27 @@ def emulator_pid() -> int | None:
     return None
 
 
+def shared_emulator_config(configs: list[RobotConfig]) -> RobotConfig:
+    """One config with every robot's bus and servos (names prefixed by the robot's), for one
+    emulator process serving them all."""
+    buses = tuple(replace(b, name=f"{c.zenoh.robot}-{b.name}") for c in configs if c.zenoh
+                  for b in c.buses)
+    joints = tuple(replace(j, name=f"{c.zenoh.robot}-{j.name}", bus=f"{c.zenoh.robot}-{j.bus}")
+                   for c in configs if c.zenoh for j in c.joints)
+    return replace(configs[0], buses=buses, joints=joints, zenoh=None)
+
+
 def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime: tuple[bool, bool],
-              events: dict[str, Any], out: Any) -> None:
+              events: dict[str, Any], out: Any, workdir: str | None = None) -> None:
     """One robot (child process): its emulator, its daemon, until ``events["phase"]`` is
     STOP. MEASURE/END bound the CPU and lateness window; hands back what it measured.
-    ``realtime``: (the emulator, the daemon's loop) under SCHED_FIFO."""
+    ``realtime``: (the emulator, the daemon's loop) under SCHED_FIFO. ``workdir``: where
+    the shared emulator serves this robot's bus (then the robot starts none of its own)."""
     with tempfile.TemporaryDirectory(prefix=f"servoflow-fleet-{name}-") as tmp:
-        config = robot_config(name, rate, state_hz, Path(tmp), zenoh_port)
-        with EmulatorProcess(config):
+        config = robot_config(name, rate, state_hz, Path(workdir or tmp), zenoh_port)
+        with EmulatorProcess(config) if workdir is None else contextlib.nullcontext():
             emu = emulator_pid()
-            if realtime[0]:
+            if realtime[0] and emu is not None:
                 raise_emulator(EMULATOR_PRIORITY)
             # A reply may be 20 ms late rather than the driver's 2 ms allowance: eight emulators
             # on a loaded 2-core host are not servos with a CPU each, and a missed reply at the
@@ -200,6 +220,7 @@ class Controller:
     session: Any = None
     publishers: dict[str, Any] = field(default_factory=dict)
     states: dict[str, list[float]] = field(default_factory=dict)   # ages, s
+    _received: list[tuple[float, str, bytes]] = field(default_factory=list)
 
     def open(self) -> None:
         import zenoh
@@ -214,7 +235,8 @@ class Controller:
         self.states = {n: [] for n in self.names}
         for n in self.names:
             self.publishers[n] = self.session.declare_publisher(f"servoflow/{n}/target", express=True)
-        self.session.declare_subscriber("servoflow/*/state", self._on_state)
+        # On the thread that received it (as the daemon's target key: daemon/service/zenoh_link.py)
+        self.session.declare_subscriber("servoflow/*/state", direct_callback(zenoh, self._on_state))
         deadline = time.monotonic() + 30.0
         while not all(p.matching_status.matching for p in self.publishers.values()):
             if time.monotonic() > deadline:
@@ -222,12 +244,18 @@ class Controller:
             time.sleep(0.01)
 
     def _on_state(self, sample: Any) -> None:
-        now = time.time()
-        robot = str(sample.key_expr).split("/")[1]
-        stamp = json.loads(sample.payload.to_bytes())["time"]
-        ages = self.states.get(robot)
-        if ages is not None and stamp is not None:
-            ages.append(now - stamp)
+        # Kept as it came and decoded after the run (take_states): the controller stands in
+        # for another machine, and what it spends here is taken from the robots' CPUs.
+        self._received.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    def take_states(self) -> None:
+        """The states received, decoded into each robot's state ages (now - its ``time``)."""
+        for now, key, payload in self._received:
+            stamp = json.loads(payload)["time"]
+            ages = self.states.get(key.split("/")[1])
+            if ages is not None and stamp is not None:
+                ages.append(now - stamp)
+        self._received.clear()
 
     def stream(self, seconds: float, on_measure: Callable[[], None],
                on_end: Callable[[], None]) -> dict[str, list[float]]:
@@ -315,8 +343,9 @@ def robot_row(name: str, sent: list[float], result: dict[str, Any], ages: list[f
         float(np.percentile(measured, 99)) * 1e3 if measured else None, result["threads"])
 
 
-def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
-              realtime: tuple[bool, bool]) -> tuple[list[RobotRow], dict[str, float]]:
+def run_fleet(n: int, rate: float, state_hz: float, seconds: float, realtime: tuple[bool, bool],
+              shared: bool = False) -> tuple[list[RobotRow], dict[str, float]]:
+    """``shared``: one emulator process serves every robot's bus (each still its own pty)."""
     ctx = multiprocessing.get_context("spawn")
     names = [f"robot{i + 1}" for i in range(n)]
     ports = [free_tcp_port() for _ in names]
@@ -325,12 +354,35 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
     procs, pipes = [], []
     load_before = os.getloadavg()[0]
     controller = Controller(names, ports)
+    with contextlib.ExitStack() as stack:
+        workdirs: list[str | None] = [None] * n
+        emu = None
+        if shared:
+            root = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="servoflow-fleet-")))
+            for k, name in enumerate(names):
+                (root / name).mkdir()
+                workdirs[k] = str(root / name)
+            configs = [robot_config(nm, rate, state_hz, root / nm, p) for nm, p in zip(names, ports)]
+            stack.enter_context(EmulatorProcess(shared_emulator_config(configs)))
+            emu = emulator_pid()
+            if realtime[0]:
+                raise_emulator(EMULATOR_PRIORITY)
+        rows, extra = _run_fleet(ctx, names, ports, phase, events, procs, pipes, load_before, controller,
+                                 rate, state_hz, seconds, realtime, workdirs, emu)
+    return rows, extra
+
+
+def _run_fleet(ctx: Any, names: list[str], ports: list[int], phase: Any, events: dict[str, Any],
+               procs: list[Any], pipes: list[Any], load_before: float, controller: Controller,
+               rate: float, state_hz: float, seconds: float, realtime: tuple[bool, bool],
+               workdirs: list[str | None], emu: int | None) -> tuple[list[RobotRow], dict[str, float]]:
     try:
-        for name, port in zip(names, ports):
+        for name, port, workdir in zip(names, ports, workdirs):
             mine, theirs = ctx.Pipe(duplex=False)
             ready = ctx.Event()
             proc = ctx.Process(target=run_robot, name=f"servoflow-fleet-{name}",
-                               args=(name, rate, state_hz, port, realtime, dict(events, ready=ready), theirs))
+                               args=(name, rate, state_hz, port, realtime, dict(events, ready=ready), theirs,
+                                     workdir))
             proc.start()
             procs.append(proc)
             pipes.append(mine)
@@ -338,19 +390,25 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
             while not ready.wait(0.1):
                 if not proc.is_alive() or time.monotonic() > deadline:
                     raise RuntimeError(f"{proc.name} did not start (its error is above)")
-        controller.open()
         marks: dict[str, float] = {}
 
         def on_measure() -> None:
             marks["from"], marks["cpu"] = time.monotonic(), time.process_time()
+            marks["emu"] = process_cpu_seconds(emu) if emu else math.nan
             phase.value = MEASURE
 
         def on_end() -> None:
             marks["to"] = time.monotonic()
             phase.value = END
             marks["cpu_end"] = time.process_time()
+            marks["emu_end"] = process_cpu_seconds(emu) if emu else math.nan
 
-        sent = controller.stream(seconds, on_measure, on_end)
+        # The controller stands in for another machine, as the emulators stand in for servos:
+        # real-time where permitted (its session's threads too), so no put is late for want
+        # of a CPU the robots hold.
+        with realtime_inherited(CONTROLLER_PRIORITY if realtime[0] else None):
+            controller.open()
+            sent = controller.stream(seconds, on_measure, on_end)
         time.sleep(SETTLE_S)
         phase.value = STOP
         results = [p.recv() if p.poll(60.0) else None for p in pipes]
@@ -361,12 +419,16 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float,
             proc.join(30.0)
             if proc.is_alive():
                 proc.terminate()
+    controller.take_states()
     rows = []
+    wall = marks["to"] - marks["from"]
     for name, result in zip(names, results):
         if result is None:
             raise RuntimeError(f"{name} sent no results")
-        rows.append(robot_row(name, sent[name], result, controller.states[name], marks["from"], marks["to"]))
-    wall = marks["to"] - marks["from"]
+        row = robot_row(name, sent[name], result, controller.states[name], marks["from"], marks["to"])
+        if emu:     # the shared emulator's CPU, an equal share per robot
+            row.emu_pct = 100.0 * (marks["emu_end"] - marks["emu"]) / wall / len(names)
+        rows.append(row)
     return rows, {"controller_cpu_pct": 100.0 * (marks["cpu_end"] - marks["cpu"]) / wall,
                   "load_before": load_before, "load_after": os.getloadavg()[0]}
 
@@ -471,6 +533,8 @@ def main() -> None:
     p.add_argument("--state-hz", type=float, default=50.0, help="each daemon's state publication rate")
     p.add_argument("--realtime", action="store_true", help="the daemons' loops under SCHED_FIFO too")
     p.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO at all, not even the emulators")
+    p.add_argument("--shared-emulator", action="store_true",
+                   help="one emulator process for every robot's bus (each still on a pty of its own)")
     p.add_argument("--emulator-cost", action="store_true",
                    help="only the emulator's CPU per packet of one robot's traffic (see emulator_cost)")
     args = p.parse_args()
@@ -485,7 +549,7 @@ def main() -> None:
           f"SCHED_FIFO: emulators {'yes' if realtime[0] else 'no'}, daemons {'yes' if realtime[1] else 'no'}",
           flush=True)
     for n in (int(x) for x in args.robots.split(",")):
-        rows, extra = run_fleet(n, args.rate, args.state_hz, args.seconds, realtime)
+        rows, extra = run_fleet(n, args.rate, args.state_hz, args.seconds, realtime, args.shared_emulator)
         print("\n".join(["", *report(n, args.rate, rows, extra)]), flush=True)
 
 

@@ -27,7 +27,8 @@ PUT, DELETE = "put", "delete"
 class FakeFeed:
     """The state feed as the publisher sees it: a subscription, and states handed to it."""
 
-    def __init__(self) -> None:
+    def __init__(self, threaded: bool = False) -> None:
+        self.threaded = threaded        # False: the loop thread encodes (and must not put)
         self.subs: list[tuple[Any, float, str]] = []
         self.gone: list[Any] = []
 
@@ -94,6 +95,23 @@ def test_subscribes_at_its_rate_and_publishes_from_its_own_thread() -> None:
         pub.stop()
     assert feed.gone == [1]                     # unsubscribed on stop
     assert not pub._runner.alive
+
+
+def test_a_feed_with_a_thread_of_its_own_publishes_from_it() -> None:
+    """No publisher thread to wake per state: the feed's encoding thread does the put."""
+    feed = FakeFeed(threaded=True)
+    threads: list[str] = []
+    pub = StatePublisher(lambda: feed, lambda _payload: threads.append(threading.current_thread().name), 20.0)
+    pub.start()
+    try:
+        sink = feed.subs[0][0]
+        sink(FakeEncoded(7))                    # as the feed's encoding thread does
+        sink(FakeEncoded(8))
+        assert threads == [threading.current_thread().name] * 2 and pub.published == 2
+        assert pub.superseded == 0 and not pub._runner.alive
+    finally:
+        pub.stop()
+    assert feed.gone == [1]
 
 
 # -- the query queue --------------------------------------------------------------------------
@@ -235,7 +253,8 @@ def test_samples_go_through_the_intake_once_declared_and_not_after() -> None:
 
 
 def test_all_sources_together_are_bounded() -> None:
-    zt, _ = targets(max_total_rate_hz=100.0)
+    # real time stands still: 30 puts taking over 10 ms on a busy host would earn a token
+    zt, _ = targets(max_total_rate_hz=100.0, real_time=lambda: 5.0)
     zt.declare(FakeSession())
     for _ in range(30):     # the total burst is 10
         put(zt, b'{"targets": {"shoulder": 5}}')
@@ -256,3 +275,21 @@ def test_a_sample_names_its_session_when_it_says() -> None:
     assert sample_source(anonymous)[0] == ANONYMOUS
     key, words = sample_source(FakeSample(FakePayload(b""), source_info=Info(Entity("ab12"))))
     assert key == ("zid", "ab12") and words == "Zenoh session ab12"
+
+
+def test_targets_are_handled_on_the_thread_that_received_them() -> None:
+    """Not on a Python thread zenoh-python would wake for each sample (its default)."""
+    zenoh = pytest.importorskip("zenoh")
+    from servoflow.daemon.service.zenoh_link import direct_callback
+
+    def on_sample(sample: Any) -> None:
+        pass
+
+    handler = direct_callback(zenoh, on_sample)
+    assert isinstance(handler, zenoh.handlers.Callback)
+    assert handler.indirect is False and handler.callback is on_sample
+
+    class OlderZenoh:       # no handlers module (or no ``indirect``): the bare function
+        pass
+
+    assert direct_callback(OlderZenoh(), on_sample) is on_sample

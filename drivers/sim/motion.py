@@ -95,6 +95,7 @@ class ServoMotion:
         self.units = motion_units(model)
         self._top_tick = float(model.resolution - 1)    # the highest tick of one turn
         self._top_velocity = model.max_speed_dps * self.units.ticks_per_deg   # ticks/s, no load
+        self._top_acceleration = self._top_velocity / MOTOR_RISE_S   # the motor's own, for the load
         self._rng = random.Random(rng_seed)
         self.min_position = 0.0
         self.max_position = float(model.resolution - 1)
@@ -112,6 +113,9 @@ class ServoMotion:
         self.torque: bool = False
         self.profile_velocity: int = 0
         self.profile_acceleration: int = 0
+        # (profile velocity, profile acceleration, what _step_limits works out of them)
+        self._limits: tuple[float | None, float | None, tuple[float, float, float, float, float]] = \
+            (None, None, (0.0, 0.0, 0.0, 0.0, 0.0))
         self.blocked: bool = False
         #: a hard stop (horn ticks) and the side of it the horn is on (+1 above, -1 below)
         self.obstacle: float | None = None
@@ -137,7 +141,17 @@ class ServoMotion:
 
     @goal.setter
     def goal(self, ticks: int) -> None:
-        self._goal = round(self._clamp(float(ticks)))
+        # Into the goal range, then the horn's range (every goal write of every servo
+        # comes here): min and max written as conditionals, the same results.
+        ticks = float(ticks)
+        high, low = self.max_position, self.min_position
+        ticks = ticks if ticks < high else high
+        ticks = ticks if ticks > low else low
+        if self.multi_turn:
+            self._goal = round(self._bound_horn(ticks))
+        else:
+            top = self._top_tick
+            self._goal = round(0.0 if ticks <= 0.0 else ticks if ticks <= top else top)
 
     def set_limits(self, min_position: float, max_position: float) -> None:
         """Range goals are clamped into (horn ticks). The horn itself is left where it is."""
@@ -245,7 +259,10 @@ class ServoMotion:
         if dt <= 0.0:
             return
         if self.control == "position":
-            self._step_position(dt)
+            if self.torque and not self.blocked and self.obstacle is None:
+                self._track_goal(dt)
+            else:
+                self._step_position(dt)
         else:
             remaining = dt
             while remaining > 1e-12:
@@ -260,8 +277,8 @@ class ServoMotion:
 
     def _step_position(self, dt: float) -> None:
         """The substeps of :meth:`step` under position control: the same arithmetic as
-        :meth:`_settled` and :meth:`_integrate_position`, inlined. The emulator steps every
-        servo for every packet, so this loop is most of a robot's emulator's CPU."""
+        :meth:`_settled` and :meth:`_integrate_position`, inlined. A free horn with torque
+        on takes :meth:`_track_goal` instead."""
         # The speed and acceleration limits hold for the whole step (registers change
         # between steps): worked out once, not per substep.
         vmax, amax = self.max_velocity, self.max_acceleration
@@ -279,6 +296,64 @@ class ServoMotion:
             h = SUBSTEP_S if SUBSTEP_S < remaining else remaining
             self._integrate_position(h, vmax, amax)
             remaining -= h
+
+    def _track_goal(self, dt: float) -> None:
+        """:meth:`_step_position` for a free horn with torque on (no obstacle, not blocked),
+        the emulator's every step: :meth:`_integrate_position`'s arithmetic, operation for
+        operation, on locals, so the results are the same to the bit. The products of the
+        acceleration limit and a full substep are kept with the limits (:meth:`_step_limits`)."""
+        # Float arithmetic throughout (float - float is the interpreter's fast path).
+        at_goal = float(self._goal)
+        position, velocity, acceleration = self.position, self.velocity, self.acceleration
+        multi_turn, top = self.multi_turn, self._top_tick
+        sqrt, copysign = math.sqrt, math.copysign
+        vmax = amax = amax8 = full_reach = full_reach2 = 0.0
+        limits = False
+        remaining = dt
+        while remaining > 1e-12:
+            if velocity == 0.0 and position == at_goal:
+                velocity = acceleration = 0.0
+                break
+            if not limits:  # only for a horn that moves
+                vmax, amax, amax8, full_reach, full_reach2 = self._step_limits()
+                limits = True
+            if SUBSTEP_S < remaining:
+                h, reach, reach2 = SUBSTEP_S, full_reach, full_reach2
+            else:
+                h = remaining
+                reach, reach2 = amax * h, amax * amax * h * h
+            distance = at_goal - position     # as goal - position: the int goal is exact as a float
+            along = velocity if distance > 0.0 else -velocity
+            rest = abs(distance) - 0.5 * along * h
+            brake = 0.5 * (sqrt(reach2 + amax8 * rest) - reach) if rest > 0.0 else 0.0
+            wanted = copysign(brake if brake < vmax else vmax, distance)
+            dv = wanted - velocity
+            dv = dv if dv < reach else reach
+            dv = dv if dv > -reach else -reach
+            v_new = velocity + dv
+            new_pos = position + 0.5 * (velocity + v_new) * h
+            acceleration = dv / h
+            if (at_goal - new_pos) * distance <= 0.0:
+                new_pos = at_goal
+                v_new = 0.0
+            velocity = v_new
+            if multi_turn:
+                position = self._bound_horn(new_pos)
+            else:
+                position = 0.0 if new_pos <= 0.0 else new_pos if new_pos <= top else top
+            remaining -= h
+        self.position, self.velocity, self.acceleration = position, velocity, acceleration
+
+    def _step_limits(self) -> tuple[float, float, float, float, float]:
+        """(max_velocity, max_acceleration, 8 amax, amax h, amax^2 h^2 for a full substep h),
+        kept until the profile registers change: most steps of a servo see the same."""
+        pv, pa = self.profile_velocity, self.profile_acceleration
+        cached = self._limits
+        if cached[0] != pv or cached[1] != pa:
+            vmax, amax = self.max_velocity, self.max_acceleration
+            cached = self._limits = (pv, pa, (vmax, amax, 8.0 * amax, amax * SUBSTEP_S,
+                                              amax * amax * SUBSTEP_S * SUBSTEP_S))
+        return cached[2]
 
     def _settled(self) -> bool:
         if not self.torque or self.blocked or (self.pressing and self.velocity == 0.0):
@@ -343,7 +418,8 @@ class ServoMotion:
 
     def _update_sensors(self, dt: float) -> None:
         # Runs after every step of every servo: the clamps are conditionals (the same
-        # results as min/max) and the motor's top speed is taken from __init__.
+        # results as min/max) and the motor's top speed and acceleration are taken from
+        # __init__.
         rng = self._rng
         torque = self.torque
         if not torque:
@@ -352,7 +428,7 @@ class ServoMotion:
             load = self._stall_load()
         else:
             top_v = self._top_velocity
-            top_a = top_v / MOTOR_RISE_S
+            top_a = self._top_acceleration
             velocity = self.velocity
             friction = math.copysign(0.04, velocity) if velocity else 0.0
             load = friction + 0.15 * velocity / top_v + 0.5 * self.acceleration / top_a
@@ -379,10 +455,6 @@ class ServoMotion:
             error_deg = (self._goal - self.position) / self.units.ticks_per_deg
             return max(-1.0, min(1.0, error_deg / STALL_ERROR_DEG))
         return max(-1.0, min(1.0, self._drive_velocity() / self.no_load_velocity))
-
-    def _clamp(self, ticks: float) -> float:
-        """A goal, into the goal range and the horn's range."""
-        return self._bound_horn(max(self.min_position, min(self.max_position, ticks)))
 
     def _bound_horn(self, ticks: float) -> float:
         """Where the horn can be: one turn, or +-256 turns in multi-turn modes."""

@@ -25,9 +25,10 @@ from collections import Counter, deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import NamedTuple
 
 from servoflow.drivers.sim.emulator.faults import FaultConfig, FaultCounters, apply_faults
-from servoflow.drivers.sim.emulator.firmware import Firmware, Reply, firmware_for
+from servoflow.drivers.sim.emulator.firmware import Firmware, Reply, firmware_for, servo_index
 from servoflow.drivers.sim.emulator.pty_link import PtyLink
 from servoflow.drivers.sim.emulator.servo import EmulatedServo
 from servoflow.drivers.control_table import Model, get_family, get_model
@@ -40,8 +41,9 @@ log = logging.getLogger(__name__)
 BITS_PER_BYTE = 10  # start + 8 data + stop
 
 
-@dataclass(frozen=True)
-class TrafficRecord:
+class TrafficRecord(NamedTuple):
+    """One crossing of the pty (a named tuple: one is made for every read and every reply)."""
+
     time: float        # time.monotonic() when the bytes crossed the pty
     direction: str     # "host" (instruction from the host) or "servo" (status to the host)
     data: bytes
@@ -111,6 +113,9 @@ class EmulatedBus:
         self._firmware: Firmware = firmware_for(protocol, feetech_sync_read=feetech_sync_read)
         self._lock = threading.RLock()
         self._servos: list[EmulatedServo] = []
+        self._identity_changes = [0]    # shared by the servos (EmulatedServo.identity_changes)
+        self._audience_key: tuple[int | None, int, int] | None = None
+        self._audience_cache: tuple[list[EmulatedServo], dict[int, list[EmulatedServo]]] = ([], {})
         for servo_id, model in servos:
             self.add_servo(servo_id, model)
         self._link = PtyLink(link)
@@ -120,7 +125,7 @@ class EmulatedBus:
         self._outbox: list[tuple[float, int, bytes]] = []
         self._seq = 0
         self._line_free_at = 0.0
-        self._commands: queue.SimpleQueue[tuple[Callable[[], None], threading.Event]] = queue.SimpleQueue()
+        self._commands: queue.SimpleQueue[tuple[Callable[[], None], threading.Lock]] = queue.SimpleQueue()
         self._wake_r = self._wake_w = -1
         self._thread: threading.Thread | None = None
         self._stopping = False
@@ -138,8 +143,10 @@ class EmulatedBus:
                               rules=self._firmware.rules)
         if m.has("baud_rate"):
             servo.registers["baud_rate"] = m.baud_code(self.baudrate)
+        servo.identity_changes = self._identity_changes
         with self._lock:
             self._servos.append(servo)
+            self._audience_key = None
         return servo
 
     def servo(self, servo_id: int) -> EmulatedServo:
@@ -260,10 +267,13 @@ class EmulatedBus:
         if self._thread is None or threading.current_thread() is self._thread:
             command()
             return
-        done = threading.Event()
+        # A held lock the serving thread releases when done: an Event's set() is Python code
+        # (a condition and its waiters) the serving thread would run for every settle().
+        done = threading.Lock()
+        done.acquire()
         self._commands.put((command, done))
         self._wake()
-        if not done.wait(timeout=5.0):
+        if not done.acquire(timeout=5.0):
             raise TimeoutError(f"emulated bus {self.name}: serving thread did not respond")
 
     def _wake(self) -> None:
@@ -286,30 +296,33 @@ class EmulatedBus:
                 if self._outbox:
                     timeout = max(0.0, self._outbox[0][0] - time.monotonic())
                 ready, _, _ = select.select(fds, [], [], timeout)
+                # The host's bytes before the commands: a settle() that woke this thread as
+                # its packet arrived then finds nothing more to read (one read fewer).
+                if master is not None and master in ready:
+                    self._receive()
                 if self._wake_r in ready:
                     self._drain_wake()
-                if master is not None and master in ready and master == self._link.master_fd:
-                    self._receive()
                 self._flush_due()
         except Exception:  # keep the failure visible: a dead emulator looks like a dead bus
             log.exception("emulated bus %s: serving thread crashed", self.name)
             raise
 
     def _drain_wake(self) -> None:
+        # A short read emptied the pipe: no second read to hear EAGAIN. A command is queued
+        # before its wake-up byte is written, so every byte read stands for a command
+        # queued already; this thread alone takes them, so a queue not empty has one.
         try:
-            while os.read(self._wake_r, 512):
+            while len(os.read(self._wake_r, 512)) == 512:
                 pass
         except BlockingIOError:
             pass
-        while True:
-            try:
-                command, done = self._commands.get_nowait()
-            except queue.Empty:
-                return
+        commands = self._commands
+        while not commands.empty():
+            command, done = commands.get_nowait()
             try:
                 command()
             finally:
-                done.set()
+                done.release()
 
     def _receive(self) -> bool:
         """Handle what the host wrote (one read's worth); False when there was nothing."""
@@ -336,15 +349,14 @@ class EmulatedBus:
         return True
 
     def _process(self, packet: ParseResult, arrived: float) -> None:
-        host_baud = self._link.requested_baud()
+        # The client's port speed (an ioctl) only where it decides something: who hears the
+        # packet, or how long the replies take on the wire.
+        host_baud = self._link.requested_baud() if self.wire_timing or not self.any_baud else None
         with self._lock:
             now = self._clock()
             for s in self._servos:
                 s.advance(now)
-            if self.any_baud:
-                listening = list(self._servos)
-            else:
-                listening = [s for s in self._servos if (s.baudrate or self.baudrate) == host_baud]
+            listening, index = self._audience(host_baud)
             if isinstance(packet, CorruptPacket):
                 self.traffic.corrupt_instructions += 1
                 request_len = len(packet.raw)
@@ -356,8 +368,23 @@ class EmulatedBus:
                 # Only wire timing needs the request's length (encoding it again costs as
                 # much as a servo's share of the packet).
                 request_len = self._request_size(packet) if self.wire_timing else 0
-            replies = self._firmware.handle(packet, listening)
-            self._schedule(replies, arrived, request_len, host_baud or self.baudrate)
+            replies = self._firmware.handle(packet, listening, index)
+            if replies:  # a write's none (every tick's goals) leave nothing to schedule
+                self._schedule(replies, arrived, request_len, host_baud or self.baudrate)
+
+    def _audience(self, host_baud: int | None) -> tuple[list[EmulatedServo], dict[int, list[EmulatedServo]]]:
+        """The servos that hear a packet sent at ``host_baud``, and their index by ID. Kept
+        until the port speed, the bus's rate or a servo's ID or Baud Rate changes (or a servo
+        is added): working them out reads two registers of every servo."""
+        key = (host_baud, self.baudrate, self._identity_changes[0])
+        if key != self._audience_key:
+            if self.any_baud:
+                listening = list(self._servos)
+            else:
+                listening = [s for s in self._servos if (s.baudrate or self.baudrate) == host_baud]
+            self._audience_cache = (listening, servo_index(listening))
+            self._audience_key = key
+        return self._audience_cache
 
     def _request_size(self, packet: Instruction) -> int:
         return len(self._codec.encode_instruction(packet.id, packet.instruction, packet.params))
@@ -385,6 +412,8 @@ class EmulatedBus:
     def _flush_due(self) -> None:
         """Send the replies that are due. Those due by now go out in one write (a sync read's
         six status packets: one syscall, not six), each still counted and logged on its own."""
+        if not self._outbox:  # after most packets (every goal write)
+            return
         now = time.monotonic()
         fd = self._link.master_fd
         due: list[bytes] = []
