@@ -70,8 +70,14 @@ def restore_scs_end() -> Iterator[None]:
 
 
 def test_sts_and_scs_buses_in_one_process(restore_scs_end: None) -> None:
-    with EmulatedBus("feetech-sts", [(1, "STS3215")]) as sts_emu, \
-            EmulatedBus("feetech-scs", [(1, "SCS0009")]) as scs_emu:
+    # A goal write switches an STS servo's torque on and it starts to move: on the real clock
+    # the second round's read found it a few ticks past 2048 whenever more than about 3 ms
+    # passed between the write and the read (a loaded machine). With the motion model's clock
+    # frozen the servos stay where they are, so every read must give exactly the value the
+    # registers hold, in the bus's own byte order.
+    frozen = lambda: 0.0  # noqa: E731
+    with EmulatedBus("feetech-sts", [(1, "STS3215")], clock=frozen) as sts_emu, \
+            EmulatedBus("feetech-scs", [(1, "SCS0009")], clock=frozen) as scs_emu:
         with open_bus("feetech-sts", sts_emu.port) as sts, \
                 open_bus("feetech-scs", scs_emu.port) as scs:
             for end in (0, 1):
@@ -250,9 +256,13 @@ def test_late_reply_is_not_taken_as_the_next_answer() -> None:
         with open_bus("feetech-sts", emu.port, margin_s=0.02, scheduling_s=0.0, retries=0) as bus:
             bus.ping(1)
             emu.faults.delay_s = 0.1
+            replies = emu.traffic.replies
             with pytest.raises(BusTimeout):
                 bus.read_register(1, "present_temperature")  # 1 byte: 30 degrees C
-            time.sleep(0.15)  # the late reply is now waiting in the input buffer
+            # the late reply is now waiting in the input buffer (once the emulator sent it: on
+            # a busy machine its thread may send it well after the 0.1 s it was told)
+            wait_for(lambda: emu.traffic.replies > replies, timeout=5.0)
+            assert emu.traffic.replies == replies + 1
             emu.faults.delay_s = 0.0
             with emu.lock:
                 emu.servo(1).move_by_hand(1234)
