@@ -337,6 +337,11 @@ def test_every_recovery_starts_from_the_present_position(rig: Rig) -> None:
 
 
 def test_the_watchdog_would_never_have_fired(rig: Rig) -> None:
+    """Over everything the rig went through (the faults of the tests before this one)."""
     stats = rig.watchdog.stats
+    # Alone (or first), the rig has only just started: its history is as long as it takes.
+    deadline = time.monotonic() + 60.0
+    while stats.pets <= 20 and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert stats.pets > 20
     assert stats.misses == 0 and stats.withheld == 0, stats
