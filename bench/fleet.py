@@ -137,14 +137,23 @@ def emulator_pid() -> int | None:
     return None
 
 
-def shared_emulator_config(configs: list[RobotConfig]) -> RobotConfig:
-    """One config with every robot's bus and servos (names prefixed by the robot's), for one
-    emulator process serving them all."""
-    buses = tuple(replace(b, name=f"{c.zenoh.robot}-{b.name}") for c in configs if c.zenoh
-                  for b in c.buses)
-    joints = tuple(replace(j, name=f"{c.zenoh.robot}-{j.name}", bus=f"{c.zenoh.robot}-{j.bus}")
-                   for c in configs if c.zenoh for j in c.joints)
-    return replace(configs[0], buses=buses, joints=joints, zenoh=None)
+def shared_emulator(stack: contextlib.ExitStack, names: list[str], ports: list[int], rate: float,
+                    state_hz: float, realtime: bool) -> tuple[list[str | None], int | None]:
+    """One emulator process serving every robot's bus (each on a pty of its own), until
+    ``stack`` closes: the robots' work folders (where their buses are) and its pid."""
+    root = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="servoflow-fleet-")))
+    configs = []
+    for name, port in zip(names, ports):
+        (root / name).mkdir()
+        configs.append(robot_config(name, rate, state_hz, root / name, port))
+    # every robot's bus and servos in one config, their names prefixed by the robot's
+    buses = tuple(replace(b, name=f"{name}-{b.name}") for name, c in zip(names, configs) for b in c.buses)
+    joints = tuple(replace(j, name=f"{name}-{j.name}", bus=f"{name}-{j.bus}")
+                   for name, c in zip(names, configs) for j in c.joints)
+    stack.enter_context(EmulatorProcess(replace(configs[0], buses=buses, joints=joints, zenoh=None)))
+    if realtime:
+        raise_emulator(EMULATOR_PRIORITY)
+    return [str(root / name) for name in names], emulator_pid()
 
 
 def run_robot(name: str, rate: float, state_hz: float, zenoh_port: int, realtime: tuple[bool, bool],
@@ -355,70 +364,53 @@ def run_fleet(n: int, rate: float, state_hz: float, seconds: float, realtime: tu
     load_before = os.getloadavg()[0]
     controller = Controller(names, ports)
     with contextlib.ExitStack() as stack:
-        workdirs: list[str | None] = [None] * n
-        emu = None
+        workdirs: list[str | None] = [None] * n     # None: the robot starts its own emulator
+        emu: int | None = None
         if shared:
-            root = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="servoflow-fleet-")))
-            for k, name in enumerate(names):
-                (root / name).mkdir()
-                workdirs[k] = str(root / name)
-            configs = [robot_config(nm, rate, state_hz, root / nm, p) for nm, p in zip(names, ports)]
-            stack.enter_context(EmulatorProcess(shared_emulator_config(configs)))
-            emu = emulator_pid()
-            if realtime[0]:
-                raise_emulator(EMULATOR_PRIORITY)
-        rows, extra = _run_fleet(ctx, names, ports, phase, events, procs, pipes, load_before, controller,
-                                 rate, state_hz, seconds, realtime, workdirs, emu)
-    return rows, extra
+            workdirs, emu = shared_emulator(stack, names, ports, rate, state_hz, realtime[0])
+        try:
+            for name, port, workdir in zip(names, ports, workdirs):
+                mine, theirs = ctx.Pipe(duplex=False)
+                ready = ctx.Event()
+                proc = ctx.Process(target=run_robot, name=f"servoflow-fleet-{name}",
+                                   args=(name, rate, state_hz, port, realtime, dict(events, ready=ready), theirs,
+                                         workdir))
+                proc.start()
+                procs.append(proc)
+                pipes.append(mine)
+                deadline = time.monotonic() + 60.0
+                while not ready.wait(0.1):
+                    if not proc.is_alive() or time.monotonic() > deadline:
+                        raise RuntimeError(f"{proc.name} did not start (its error is above)")
+            marks: dict[str, float] = {}
 
+            def on_measure() -> None:
+                marks["from"], marks["cpu"] = time.monotonic(), time.process_time()
+                marks["emu"] = process_cpu_seconds(emu) if emu else math.nan
+                phase.value = MEASURE
 
-def _run_fleet(ctx: Any, names: list[str], ports: list[int], phase: Any, events: dict[str, Any],
-               procs: list[Any], pipes: list[Any], load_before: float, controller: Controller,
-               rate: float, state_hz: float, seconds: float, realtime: tuple[bool, bool],
-               workdirs: list[str | None], emu: int | None) -> tuple[list[RobotRow], dict[str, float]]:
-    try:
-        for name, port, workdir in zip(names, ports, workdirs):
-            mine, theirs = ctx.Pipe(duplex=False)
-            ready = ctx.Event()
-            proc = ctx.Process(target=run_robot, name=f"servoflow-fleet-{name}",
-                               args=(name, rate, state_hz, port, realtime, dict(events, ready=ready), theirs,
-                                     workdir))
-            proc.start()
-            procs.append(proc)
-            pipes.append(mine)
-            deadline = time.monotonic() + 60.0
-            while not ready.wait(0.1):
-                if not proc.is_alive() or time.monotonic() > deadline:
-                    raise RuntimeError(f"{proc.name} did not start (its error is above)")
-        marks: dict[str, float] = {}
+            def on_end() -> None:
+                marks["to"] = time.monotonic()
+                phase.value = END
+                marks["cpu_end"] = time.process_time()
+                marks["emu_end"] = process_cpu_seconds(emu) if emu else math.nan
 
-        def on_measure() -> None:
-            marks["from"], marks["cpu"] = time.monotonic(), time.process_time()
-            marks["emu"] = process_cpu_seconds(emu) if emu else math.nan
-            phase.value = MEASURE
-
-        def on_end() -> None:
-            marks["to"] = time.monotonic()
-            phase.value = END
-            marks["cpu_end"] = time.process_time()
-            marks["emu_end"] = process_cpu_seconds(emu) if emu else math.nan
-
-        # The controller stands in for another machine, as the emulators stand in for servos:
-        # real-time where permitted (its session's threads too), so no put is late for want
-        # of a CPU the robots hold.
-        with realtime_inherited(CONTROLLER_PRIORITY if realtime[0] else None):
-            controller.open()
-            sent = controller.stream(seconds, on_measure, on_end)
-        time.sleep(SETTLE_S)
-        phase.value = STOP
-        results = [p.recv() if p.poll(60.0) else None for p in pipes]
-    finally:
-        phase.value = STOP
-        controller.close()
-        for proc in procs:
-            proc.join(30.0)
-            if proc.is_alive():
-                proc.terminate()
+            # The controller stands in for another machine, as the emulators stand in for servos:
+            # real-time where permitted (its session's threads too), so no put is late for want
+            # of a CPU the robots hold.
+            with realtime_inherited(CONTROLLER_PRIORITY if realtime[0] else None):
+                controller.open()
+                sent = controller.stream(seconds, on_measure, on_end)
+            time.sleep(SETTLE_S)
+            phase.value = STOP
+            results = [p.recv() if p.poll(60.0) else None for p in pipes]
+        finally:
+            phase.value = STOP
+            controller.close()
+            for proc in procs:
+                proc.join(30.0)
+                if proc.is_alive():
+                    proc.terminate()
     controller.take_states()
     rows = []
     wall = marks["to"] - marks["from"]
