@@ -272,6 +272,9 @@ class LeaderProcessWorker(ChildHandle):
         delay = RESTART_FIRST
         while not self._stopping.wait(delay):
             with self._life:
+                # the new child's future before the check: a stop from here on fails it (and
+                # ends the wait for the child), one before it is seen here
+                self._ready = concurrent.futures.Future()
                 if self._stopping.is_set():
                     return
                 try:
@@ -289,7 +292,6 @@ class LeaderProcessWorker(ChildHandle):
         assert self._schedule is not None
         self._end_child(0.0)               # reap the one that ended, close its channels
         self._carried = [getattr(self.counters, name) for name in COUNTERS]
-        self._ready = concurrent.futures.Future()
         self._stopped = False
         self.launch(torque_off_first=True)
         self.wait_ready(on_fail=lambda: self._end_child(1.0))    # (a stop ends the wait)
