@@ -216,7 +216,7 @@ class ControlLoop:
         self._process_workers = tuple(w for w in self.workers.values() if isinstance(w, ProcessBusWorker))
         # A worker thread needs the interpreter's lock, which the loop thread holds until it
         # sleeps: woken at the post, it would only wait for the lock (two more context
-        # switches a tick, and a cold start on another CPU). Woken at the end of the tick,
+        # switches a tick). Woken at the end of the tick,
         # it starts as the loop thread lets go, with the goals as early on the wire as before.
         self._deferred_wakes = tuple(w.mailbox for w in self.workers.values()
                                      if self.threaded and not isinstance(w, ProcessBusWorker))
