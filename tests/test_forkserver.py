@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -67,6 +68,22 @@ def demo_text(tmp: Path) -> str:
     for bus in ("arm", "head"):
         text = text.replace(f'name = "{bus}"', f'name = "{bus}"\nworker = "process"', 1)
     return text
+
+
+def test_an_emulator_process_ended_by_a_signal_does_not_hang_its_exit(tmp_path: Path) -> None:
+    """A SIGTERM to the whole process group (``timeout``, a service stop) ends the emulator
+    child first; setting the stop event it was waiting on would then block for ever."""
+    base = load_config(demo_config_path())
+    cfg = replace(base, buses=tuple(replace(b, port=str(tmp_path / b.name)) for b in base.buses))
+    emulator = EmulatorProcess(cfg).__enter__()
+    pid = emulator._proc.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGTERM)
+    wait_for(lambda: not exists(pid), 10.0, "the emulator ended")
+    leaving = threading.Thread(target=emulator.__exit__, daemon=True)
+    leaving.start()
+    leaving.join(10.0)      # a bound, not a timing: it blocked for ever
+    assert not leaving.is_alive()
 
 
 def test_closing_the_server_kills_a_worker_that_does_not_end(tmp_path: Path) -> None:

@@ -192,6 +192,10 @@ class EmulatorProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        if self._proc.pid is not None and not self._proc.is_alive():
+            # Ended already (a SIGTERM to the whole process group, as `timeout` or a service
+            # stop sends): setting the event would wait for ever for the waiter that died.
+            return
         self._stop.set()
         if self._proc.pid is None:
             return
