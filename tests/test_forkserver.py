@@ -78,8 +78,12 @@ def test_an_emulator_process_ended_by_a_signal_does_not_hang_its_exit(tmp_path: 
     emulator = EmulatorProcess(cfg).__enter__()
     pid = emulator._proc.pid
     assert pid is not None
+    # killed while it waits on the stop event (the case that hung), not before it got there
+    sleepers = emulator._stop._cond._sleeping_count     # type: ignore[attr-defined]
+    wait_for(lambda: sleepers.get_value() == 1, 10.0, "the emulator waiting to be stopped")
     os.kill(pid, signal.SIGTERM)
-    wait_for(lambda: not exists(pid), 10.0, "the emulator ended")
+    # all of it, not only its main thread (a zombie while its other threads still exit)
+    wait_for(lambda: not emulator._proc.is_alive(), 10.0, "the emulator ended")
     leaving = threading.Thread(target=emulator.__exit__, daemon=True)
     leaving.start()
     leaving.join(10.0)      # a bound, not a timing: it blocked for ever
